@@ -1,0 +1,328 @@
+"""Rig configuration: the physical set-up every process agrees on (ARCHITECTURE §3).
+
+A rig is described by one TOML file (``deploy/rig/paper.toml`` is the paper's rig and the
+default of the simulated one). Every field is validated on load; an error names the file,
+the dotted field and the bad value, and nothing half-loaded is returned. Single fields can
+be overridden from the command line as ``section.field=value`` (see :func:`apply_overrides`).
+
+All values are SI (metres, seconds, pascals, kilograms); the TOML keys carry the unit in
+their name (``pitch_m``, ``frequency_hz``) so that a person editing the file cannot mistake
+millimetres for metres.
+"""
+
+from __future__ import annotations
+
+import copy
+import math
+import tomllib
+from dataclasses import dataclass, field, fields
+from pathlib import Path
+from typing import Any
+
+DEFAULT_RIG_FILE = Path(__file__).resolve().parent.parent / "deploy" / "rig" / "paper.toml"
+
+
+class ConfigError(ValueError):
+    """A configuration file or override is malformed: the message names file, field, value."""
+
+
+@dataclass(frozen=True)
+class ArrayConfig:
+    """The phased array. Element i = iy * nx + ix (row-major from the {C_T} origin).
+
+    Element centres sit at ((ix + 0.5) * pitch, (iy + 0.5) * pitch, 0) in {C_T}: the origin is
+    the top-left corner of the emitting face, z points into the water.
+    """
+
+    nx: int = 50
+    ny: int = 50
+    pitch_m: float = 1.0e-3
+    element_size_m: float = 1.0e-3
+    element_shape: str = "square"  # "square" (sinc × sinc) or "circle" (2 J1(x)/x)
+    frequency_hz: float = 2.3e6
+    drive_vpp: float = 5.0
+    # Far-field pressure amplitude of one element on its axis times distance, Pa·m, at
+    # drive_vpp. The simulator and the trap report scale the field with it.
+    source_pa_m: float = 1.0
+    phase_bits: int = 8
+
+
+@dataclass(frozen=True)
+class MediumConfig:
+    """The fluid the particle moves in (deionised water at room temperature by default)."""
+
+    density_kg_m3: float = 998.0
+    sound_speed_m_s: float = 1482.0
+    viscosity_pa_s: float = 1.0e-3
+
+
+@dataclass(frozen=True)
+class TankConfig:
+    """The water tank on top of the array; corners in {C_T}, metres."""
+
+    min_m: tuple[float, float, float] = (-0.030, -0.030, 0.0)
+    max_m: tuple[float, float, float] = (0.080, 0.080, 0.060)
+
+
+@dataclass(frozen=True)
+class WorkspaceConfig:
+    """Where the system may place a trap: inside the cameras' common field of view and above
+    the array footprint, with a margin; corners in {C_T}, metres."""
+
+    min_m: tuple[float, float, float] = (0.008, 0.010, 0.025)
+    max_m: tuple[float, float, float] = (0.038, 0.040, 0.050)
+
+
+@dataclass(frozen=True)
+class CameraConfig:
+    """One camera's sensor (the optics live in the calibration and, for the sim, the scenario)."""
+
+    width: int = 2448
+    height: int = 2050
+    fps: float = 15.0
+
+
+@dataclass(frozen=True)
+class CalibrationPrior:
+    """The paper's calibration (Eq. 5 and Section V.B), used as nominal optics by the simulator
+    and as the starting guess by the calibration tool. J in px/m, rows [uH, vH, uV, vV]."""
+
+    jacobian_px_per_m: tuple[tuple[float, float, float], ...] = (
+        (-200.0, -63100.0, -900.0),
+        (-100.0, 1200.0, -63400.0),
+        (-62300.0, -4400.0, 300.0),
+        (4300.0, -62300.0, 1100.0),
+    )
+    reference_xyz_m: tuple[float, float, float] = (0.025, 0.025, 0.040)
+    reference_uv_h_px: tuple[float, float] = (1328.1, 716.4)
+    reference_uv_v_px: tuple[float, float] = (854.2, 951.4)
+
+
+@dataclass(frozen=True)
+class CanConfig:
+    """The CAN link between gateway and FPGA boards (ARCHITECTURE §6)."""
+
+    fd: bool = False
+    nominal_bitrate: int = 500_000
+    data_bitrate: int = 2_000_000
+    boards_x: int = 2  # the array is tiled into boards_x × boards_y FPGA boards
+    boards_y: int = 2
+
+
+@dataclass(frozen=True)
+class TimingConfig:
+    """Latency defaults used until measurements exist (the paper: 60 ms and 90 ms)."""
+
+    t_dip_default_s: float = 0.060
+    t_trans_default_s: float = 0.090
+
+
+@dataclass(frozen=True)
+class RigConfig:
+    """The whole rig. ``name`` is the rig id in every Zenoh key (``acoustrap/<name>/...``)."""
+
+    name: str = "sim"
+    array: ArrayConfig = field(default_factory=ArrayConfig)
+    medium: MediumConfig = field(default_factory=MediumConfig)
+    tank: TankConfig = field(default_factory=TankConfig)
+    workspace: WorkspaceConfig = field(default_factory=WorkspaceConfig)
+    camera: CameraConfig = field(default_factory=CameraConfig)
+    calibration_prior: CalibrationPrior = field(default_factory=CalibrationPrior)
+    can: CanConfig = field(default_factory=CanConfig)
+    timing: TimingConfig = field(default_factory=TimingConfig)
+
+    @property
+    def wavelength_m(self) -> float:
+        """λ = c0 / f (≈ 0.644 mm for the paper's rig)."""
+        return self.medium.sound_speed_m_s / self.array.frequency_hz
+
+    @property
+    def wavenumber_rad_m(self) -> float:
+        """k = 2π / λ."""
+        return 2.0 * math.pi / self.wavelength_m
+
+    def in_workspace(self, xyz_m: tuple[float, float, float] | list[float]) -> bool:
+        """True when the point lies inside the trapping workspace (inclusive)."""
+        lo, hi = self.workspace.min_m, self.workspace.max_m
+        return all(lo[i] <= float(xyz_m[i]) <= hi[i] for i in range(3))
+
+
+# ---------------------------------------------------------------------------------------
+# Validation rules: (min, max) for numbers, allowed values for strings. Checked on load.
+_RULES: dict[str, Any] = {
+    "name": r"^[A-Za-z0-9_\-]{1,32}$",
+    "array.nx": (1, 1024),
+    "array.ny": (1, 1024),
+    "array.pitch_m": (1e-5, 0.1),
+    "array.element_size_m": (1e-5, 0.1),
+    "array.element_shape": ("square", "circle"),
+    "array.frequency_hz": (1e3, 1e9),
+    "array.drive_vpp": (0.0, 1000.0),
+    "array.source_pa_m": (0.0, 1e6),
+    "array.phase_bits": (1, 16),
+    "medium.density_kg_m3": (1.0, 1e5),
+    "medium.sound_speed_m_s": (10.0, 1e5),
+    "medium.viscosity_pa_s": (1e-7, 10.0),
+    "camera.width": (1, 100_000),
+    "camera.height": (1, 100_000),
+    "camera.fps": (0.01, 10_000.0),
+    "can.nominal_bitrate": (1_000, 1_000_000),
+    "can.data_bitrate": (1_000, 12_000_000),
+    "can.boards_x": (1, 64),
+    "can.boards_y": (1, 64),
+    "timing.t_dip_default_s": (0.0, 10.0),
+    "timing.t_trans_default_s": (0.0, 10.0),
+}
+
+
+def _check_value(where: str, dotted: str, value: Any, default: Any) -> Any:
+    """Coerce ``value`` to the type of ``default`` and check it against _RULES[dotted]."""
+    import re
+
+    def bad(why: str) -> ConfigError:
+        return ConfigError(f"{where}: field '{dotted}' = {value!r}: {why}")
+
+    if isinstance(default, bool):
+        if not isinstance(value, bool):
+            raise bad("expected true or false")
+        out: Any = value
+    elif isinstance(default, int):
+        if isinstance(value, bool) or not isinstance(value, int):
+            raise bad("expected an integer")
+        out = value
+    elif isinstance(default, float):
+        if isinstance(value, bool) or not isinstance(value, int | float):
+            raise bad("expected a number")
+        out = float(value)
+        if not math.isfinite(out):
+            raise bad("must be finite")
+    elif isinstance(default, str):
+        if not isinstance(value, str):
+            raise bad("expected a string")
+        out = value
+    elif isinstance(default, tuple):
+        if not isinstance(value, list | tuple) or len(value) != len(default):
+            raise bad(f"expected a list of {len(default)} items")
+        out = tuple(
+            _check_value(where, f"{dotted}[{i}]", v, d)
+            for i, (v, d) in enumerate(zip(value, default, strict=True))
+        )
+        return out
+    else:  # pragma: no cover - programming error
+        raise TypeError(f"unsupported default type for {dotted}")
+    rule = _RULES.get(dotted)
+    if isinstance(rule, tuple) and rule and isinstance(rule[0], str):
+        if out not in rule:
+            raise bad(f"must be one of {', '.join(rule)}")
+    elif isinstance(rule, tuple):
+        lo, hi = rule
+        if not (lo <= out <= hi):
+            raise bad(f"must lie in [{lo}, {hi}]")
+    elif isinstance(rule, str) and not re.match(rule, out):
+        raise bad(f"must match {rule}")
+    return out
+
+
+def _build(cls: type, data: dict[str, Any], where: str, prefix: str) -> Any:
+    """Build dataclass ``cls`` from a TOML table, refusing unknown keys."""
+    if not isinstance(data, dict):
+        raise ConfigError(f"{where}: section '{prefix.rstrip('.')}' = {data!r}: expected a table")
+    known = {f.name: f for f in fields(cls)}
+    for key in data:
+        if key not in known:
+            raise ConfigError(
+                f"{where}: unknown field '{prefix}{key}' (known: {', '.join(sorted(known))})"
+            )
+    defaults = cls()
+    kwargs: dict[str, Any] = {}
+    for name in known:
+        default = getattr(defaults, name)
+        if name not in data:
+            continue
+        dotted = f"{prefix}{name}"
+        if hasattr(default, "__dataclass_fields__"):
+            kwargs[name] = _build(type(default), data[name], where, dotted + ".")
+        else:
+            kwargs[name] = _check_value(where, dotted, data[name], default)
+    obj = cls(**kwargs)
+    _cross_check(obj, where, prefix)
+    return obj
+
+
+def _cross_check(obj: Any, where: str, prefix: str) -> None:
+    """Rules that involve more than one field."""
+    if isinstance(obj, ArrayConfig) and obj.element_size_m > obj.pitch_m * 1.0000001:
+        raise ConfigError(
+            f"{where}: field '{prefix}element_size_m' = {obj.element_size_m!r}: "
+            f"larger than the pitch {obj.pitch_m!r}"
+        )
+    if isinstance(obj, TankConfig | WorkspaceConfig):
+        for i, axis in enumerate("xyz"):
+            if not obj.min_m[i] < obj.max_m[i]:
+                raise ConfigError(
+                    f"{where}: field '{prefix}max_m[{i}]' = {obj.max_m[i]!r}: must exceed "
+                    f"min_m[{i}] = {obj.min_m[i]!r} ({axis})"
+                )
+    if isinstance(obj, RigConfig):
+        for i in range(3):
+            if not (
+                obj.tank.min_m[i] <= obj.workspace.min_m[i]
+                and obj.workspace.max_m[i] <= obj.tank.max_m[i]
+            ):
+                raise ConfigError(
+                    f"{where}: field 'workspace' = {obj.workspace.min_m}..{obj.workspace.max_m}:"
+                    f" must lie inside the tank {obj.tank.min_m}..{obj.tank.max_m}"
+                )
+
+
+def parse_override(text: str) -> tuple[str, Any]:
+    """Parse one ``section.field=value`` flag; the value is read as a TOML value, falling back
+    to a bare string (so ``name=rig2`` and ``array.frequency_hz=2.3e6`` both work)."""
+    if "=" not in text:
+        raise ConfigError(f"override {text!r}: expected section.field=value")
+    key, raw = text.split("=", 1)
+    key = key.strip()
+    try:
+        value = tomllib.loads(f"v = {raw}")["v"]
+    except tomllib.TOMLDecodeError:
+        value = raw.strip()
+    return key, value
+
+
+def apply_overrides(data: dict[str, Any], overrides: list[str]) -> dict[str, Any]:
+    """Return a copy of the raw table ``data`` with each ``a.b=value`` override applied."""
+    out = copy.deepcopy(data)
+    for text in overrides:
+        key, value = parse_override(text)
+        parts = key.split(".")
+        node = out
+        for part in parts[:-1]:
+            node = node.setdefault(part, {})
+            if not isinstance(node, dict):
+                raise ConfigError(f"override {text!r}: '{part}' is not a section")
+        node[parts[-1]] = value
+    return out
+
+
+def rig_from_dict(data: dict[str, Any], where: str = "<dict>") -> RigConfig:
+    """Validate a raw table (as TOML gives it) into a :class:`RigConfig`."""
+    return _build(RigConfig, data, where, "")
+
+
+def load_rig(path: str | Path | None = None, overrides: list[str] | None = None) -> RigConfig:
+    """Load and validate a rig TOML file (the paper's rig when ``path`` is None).
+
+    Raises :class:`ConfigError` naming the file, the field and the bad value.
+    """
+    p = Path(path) if path is not None else DEFAULT_RIG_FILE
+    try:
+        raw = tomllib.loads(p.read_text(encoding="utf-8"))
+    except FileNotFoundError as exc:
+        raise ConfigError(f"{p}: rig file not found") from exc
+    except tomllib.TOMLDecodeError as exc:
+        raise ConfigError(f"{p}: not valid TOML: {exc}") from exc
+    where = str(p)
+    if overrides:
+        raw = apply_overrides(raw, overrides)
+        where += " (with overrides " + ", ".join(overrides) + ")"
+    return rig_from_dict(raw, where)
