@@ -1,0 +1,739 @@
+"""Eye-to-hand calibration: camera models, their fits and the versioned calibration file.
+
+The paper (Section II.B) relates motion in the array frame {C_T} to motion of the image
+feature in both cameras with an image Jacobian (Eq. 1)
+
+    [ΔuH, ΔvH, ΔuV, ΔvV]^T = J [Δx, Δy, Δz]^T,
+
+and localises a particle about the centroid of n reference points with the pseudo-inverse of
+J (Eq. 2). That is an affine camera model; it is exact for telecentric optics only. For zoom
+lenses that are not telecentric this module also fits a projective (pinhole) model per camera:
+a 3×4 matrix P from ≥ 6 points by the normalised DLT (Hartley & Zisserman, Alg. 7.1), with
+linear triangulation from the two views and an optional Gauss-Newton refinement of the
+reprojection error.
+
+Conventions (ARCHITECTURE §2): positions in metres in {C_T}; pixels (u, v) = (column, row)
+with pixel centres on integers; the four image coordinates are always ordered
+[uH, vH, uV, vV] (Eq. 1 row order). J is stored in px/m (the paper prints px/µm = 1e-6 px/m).
+
+Both models share one interface (``project``, ``jacobian_at``, ``localise``), so the locator
+can use either and can update a track from one camera alone (``solve_rows``).
+
+The calibration file is JSON (see :class:`CalibrationFile` and ``docs/calibration.md``):
+format name and version, the rig it belongs to, the creation date, the models, the points
+they were fitted on, their residuals and the localisation error on held-out points. The loader
+refuses a malformed file, or one made for another rig, with an error that names the field and
+the bad value.
+"""
+
+from __future__ import annotations
+
+import datetime as _dt
+import json
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Protocol
+
+import numpy as np
+
+from common.rig import RigConfig
+
+FORMAT_NAME = "acoustrap-calibration"
+FORMAT_VERSION = 1
+CAMERAS: tuple[str, str] = ("H", "V")
+# Rows of the four-vector [uH, vH, uV, vV] that belong to each camera (Eq. 1 row order).
+CAMERA_ROWS: dict[str, tuple[int, int]] = {"H": (0, 1), "V": (2, 3)}
+MODEL_NAMES: tuple[str, str] = ("jacobian", "projective")
+
+
+class CalibrationError(ValueError):
+    """A calibration is malformed, degenerate or for another rig; the message names the field."""
+
+
+def _as_array(name: str, value: Any, shape: tuple[int, ...]) -> np.ndarray:
+    """Convert to a finite float64 array of exactly ``shape`` or raise naming ``name``."""
+    try:
+        arr = np.asarray(value, dtype=np.float64)
+    except (TypeError, ValueError) as exc:
+        raise CalibrationError(f"field '{name}' = {value!r}: not numeric") from exc
+    if arr.shape != shape:
+        raise CalibrationError(f"field '{name}' = {value!r}: expected shape {shape}, got {arr.shape}")
+    if not np.all(np.isfinite(arr)):
+        raise CalibrationError(f"field '{name}' = {value!r}: must be finite")
+    return arr
+
+
+def rows_of(cameras: Sequence[str]) -> list[int]:
+    """Indices into [uH, vH, uV, vV] for the given cameras ("H", "V"), in row order."""
+    out: list[int] = []
+    for cam in cameras:
+        if cam not in CAMERA_ROWS:
+            raise CalibrationError(f"camera = {cam!r}: must be one of {', '.join(CAMERAS)}")
+        out.extend(CAMERA_ROWS[cam])
+    return sorted(out)
+
+
+class CameraModel(Protocol):
+    """What the locator needs from a calibration model (both models implement it)."""
+
+    name: str
+
+    def project(self, xyz_m: np.ndarray) -> np.ndarray:
+        """Image coordinates [uH, vH, uV, vV] (px) of points (..., 3) in {C_T} (m)."""
+        ...
+
+    def jacobian_at(self, xyz_m: np.ndarray) -> np.ndarray:
+        """d[uH, vH, uV, vV]/d[x, y, z] at one point, (4, 3) px/m."""
+        ...
+
+    def localise(self, uv_px: np.ndarray) -> np.ndarray:
+        """Position (3,) in {C_T} (m) from both cameras' image coordinates (4,) px."""
+        ...
+
+
+# ---------------------------------------------------------------------------------------
+# The image Jacobian model (Eq. 1, Eq. 2)
+
+
+@dataclass(frozen=True)
+class JacobianModel:
+    """Affine model of Eq. 1 about the reference centroids of Eq. 2.
+
+    ``jacobian_px_per_m`` is J (4, 3) in px/m; ``reference_xyz_m`` is (1/n) Σ [x, y, z]_ref
+    and ``reference_uv_px`` is (1/n) Σ [uH, vH, uV, vV]_ref.
+    """
+
+    jacobian_px_per_m: np.ndarray
+    reference_xyz_m: np.ndarray
+    reference_uv_px: np.ndarray
+    name: str = "jacobian"
+
+    def __post_init__(self) -> None:
+        J = _as_array("jacobian.jacobian_px_per_m", self.jacobian_px_per_m, (4, 3))
+        if np.linalg.matrix_rank(J) < 3:
+            raise CalibrationError(
+                f"field 'jacobian.jacobian_px_per_m' = {J.tolist()!r}: rank < 3, the two "
+                "cameras do not observe all three axes"
+            )
+        object.__setattr__(self, "jacobian_px_per_m", J)
+        object.__setattr__(
+            self,
+            "reference_xyz_m",
+            _as_array("jacobian.reference_xyz_m", self.reference_xyz_m, (3,)),
+        )
+        object.__setattr__(
+            self,
+            "reference_uv_px",
+            _as_array("jacobian.reference_uv_px", self.reference_uv_px, (4,)),
+        )
+        object.__setattr__(self, "_pinv", np.linalg.pinv(J))
+
+    @classmethod
+    def from_prior(cls, rig: RigConfig) -> JacobianModel:
+        """The paper's calibration (Eq. 5 and the Section V.B centroids) from the rig config."""
+        prior = rig.calibration_prior
+        return cls(
+            np.array(prior.jacobian_px_per_m),
+            np.array(prior.reference_xyz_m),
+            np.array([*prior.reference_uv_h_px, *prior.reference_uv_v_px]),
+        )
+
+    def project(self, xyz_m: np.ndarray) -> np.ndarray:
+        """Eq. 1 about the reference centroid: uv = uv_ref + J (xyz − xyz_ref)."""
+        xyz = np.asarray(xyz_m, dtype=np.float64)
+        return self.reference_uv_px + (xyz - self.reference_xyz_m) @ self.jacobian_px_per_m.T
+
+    def jacobian_at(self, xyz_m: np.ndarray) -> np.ndarray:
+        """J itself: the affine model has the same Jacobian everywhere."""
+        return self.jacobian_px_per_m
+
+    def localise(self, uv_px: np.ndarray) -> np.ndarray:
+        """Eq. 2: xyz = J⁺ (uv − (1/n) Σ uv_ref) + (1/n) Σ xyz_ref (works on (..., 4) too)."""
+        uv = np.asarray(uv_px, dtype=np.float64)
+        pinv: np.ndarray = self._pinv  # type: ignore[attr-defined]
+        return (uv - self.reference_uv_px) @ pinv.T + self.reference_xyz_m
+
+
+def fit_jacobian(xyz_m: np.ndarray, uv_px: np.ndarray) -> JacobianModel:
+    """Least-squares J from stage positions and the needle tip's image coordinates.
+
+    The increments are taken about the centroids, Δxyz_k = xyz_k − mean(xyz) and
+    Δuv_k = uv_k − mean(uv), and J minimises Σ_k |Δuv_k − J Δxyz_k|² (Eq. 1). This is the
+    least-squares solution over all pairwise stage increments as well (the centroid form is
+    the same normal equations, better conditioned), and the centroids are exactly the
+    reference centroids of Eq. 2. Needs ≥ 4 points that are not coplanar.
+    """
+    xyz = np.asarray(xyz_m, dtype=np.float64)
+    uv = np.asarray(uv_px, dtype=np.float64)
+    if xyz.ndim != 2 or xyz.shape[1] != 3:
+        raise CalibrationError(f"xyz_m shape {xyz.shape}: expected (n, 3)")
+    if uv.shape != (xyz.shape[0], 4):
+        raise CalibrationError(f"uv_px shape {uv.shape}: expected ({xyz.shape[0]}, 4)")
+    if xyz.shape[0] < 4:
+        raise CalibrationError(f"n = {xyz.shape[0]} reference points: need at least 4")
+    ref_xyz = xyz.mean(axis=0)
+    ref_uv = uv.mean(axis=0)
+    dx = xyz - ref_xyz
+    du = uv - ref_uv
+    if np.linalg.matrix_rank(dx, tol=1e-9) < 3:
+        raise CalibrationError("reference points are coplanar or collinear: J is not determined")
+    Jt, *_ = np.linalg.lstsq(dx, du, rcond=None)
+    return JacobianModel(Jt.T, ref_xyz, ref_uv)
+
+
+# ---------------------------------------------------------------------------------------
+# The projective model (normalised DLT per camera, triangulation)
+
+
+def _similarity_normaliser(points: np.ndarray) -> np.ndarray:
+    """Hartley's normalising transform: centroid to 0, mean distance to √dim."""
+    dim = points.shape[1]
+    centre = points.mean(axis=0)
+    mean_dist = float(np.mean(np.linalg.norm(points - centre, axis=1)))
+    if mean_dist <= 0.0:
+        raise CalibrationError("points all coincide: cannot normalise")
+    s = math.sqrt(dim) / mean_dist
+    T = np.eye(dim + 1)
+    T[:dim, :dim] *= s
+    T[:dim, dim] = -s * centre
+    return T
+
+
+def project_with(P: np.ndarray, xyz_m: np.ndarray) -> np.ndarray:
+    """Pinhole projection of points (..., 3) with a 3×4 P: (..., 2) pixels."""
+    xyz = np.asarray(xyz_m, dtype=np.float64)
+    h = xyz @ P[:, :3].T + P[:, 3]
+    return h[..., :2] / h[..., 2:3]
+
+
+def fit_dlt(xyz_m: np.ndarray, uv_px: np.ndarray, refine: bool = True) -> np.ndarray:
+    """Camera matrix P (3, 4) from ≥ 6 non-coplanar 3-D ↔ 2-D correspondences.
+
+    Normalised DLT: both point sets are moved to their centroid and scaled (mean distance √3,
+    √2), the 2n × 12 system A p = 0 is solved by SVD, and P is denormalised as T2⁻¹ P̃ T3.
+    With ``refine`` the algebraic solution is polished by Levenberg-Marquardt on the
+    reprojection error (geometric error, Hartley & Zisserman Alg. 7.1). P is scaled so that
+    |P[2, :3]| = 1 (its sign chosen so that points are in front: w > 0).
+    """
+    xyz = np.asarray(xyz_m, dtype=np.float64)
+    uv = np.asarray(uv_px, dtype=np.float64)
+    n = xyz.shape[0]
+    if xyz.shape != (n, 3) or uv.shape != (n, 2):
+        raise CalibrationError(f"DLT input shapes {xyz.shape}, {uv.shape}: expected (n,3), (n,2)")
+    if n < 6:
+        raise CalibrationError(f"n = {n} points: the DLT needs at least 6")
+    if np.linalg.matrix_rank(xyz - xyz.mean(axis=0), tol=1e-9) < 3:
+        raise CalibrationError("DLT points are coplanar: P is not determined")
+    T3 = _similarity_normaliser(xyz)
+    T2 = _similarity_normaliser(uv)
+    X = np.c_[xyz, np.ones(n)] @ T3.T
+    x = np.c_[uv, np.ones(n)] @ T2.T
+    A = np.zeros((2 * n, 12))
+    A[0::2, 4:8] = -x[:, 2:3] * X
+    A[0::2, 8:12] = x[:, 1:2] * X
+    A[1::2, 0:4] = x[:, 2:3] * X
+    A[1::2, 8:12] = -x[:, 0:1] * X
+    _, _, Vt = np.linalg.svd(A)
+    Pn = Vt[-1].reshape(3, 4)
+    P = np.linalg.inv(T2) @ Pn @ T3
+    P = _normalise_P(P, xyz)
+    if refine:
+        from scipy.optimize import least_squares
+
+        def residual(p: np.ndarray) -> np.ndarray:
+            return (project_with(p.reshape(3, 4), xyz) - uv).ravel()
+
+        scale = np.abs(P).ravel() + 1e-12
+        sol = least_squares(
+            lambda q: residual(q * scale), np.ones(12), method="lm", xtol=1e-12, ftol=1e-12
+        )
+        P = _normalise_P((sol.x * scale).reshape(3, 4), xyz)
+    return P
+
+
+def _normalise_P(P: np.ndarray, xyz: np.ndarray) -> np.ndarray:
+    """Fix the projective scale: |P[2, :3]| = 1 and w > 0 at the points' centroid."""
+    norm = float(np.linalg.norm(P[2, :3]))
+    if norm <= 0.0:
+        raise CalibrationError("DLT gave P with a zero third row: the camera is degenerate")
+    P = P / norm
+    if float(P[2, :3] @ xyz.mean(axis=0) + P[2, 3]) < 0.0:
+        P = -P
+    return P
+
+
+def _projective_jacobian(P: np.ndarray, xyz: np.ndarray) -> np.ndarray:
+    """d(u, v)/d(x, y, z) of a pinhole camera at one point, (2, 3) px/m."""
+    h = P[:, :3] @ xyz + P[:, 3]
+    u, v = h[0] / h[2], h[1] / h[2]
+    return np.vstack([P[0, :3] - u * P[2, :3], P[1, :3] - v * P[2, :3]]) / h[2]
+
+
+@dataclass(frozen=True)
+class ProjectiveModel:
+    """One pinhole camera matrix per camera: ``P_H``, ``P_V`` (3, 4), {C_T} metres → pixels."""
+
+    P_H: np.ndarray
+    P_V: np.ndarray
+    refine_iterations: int = 5
+    name: str = "projective"
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "P_H", _as_array("projective.P_H", self.P_H, (3, 4)))
+        object.__setattr__(self, "P_V", _as_array("projective.P_V", self.P_V, (3, 4)))
+        for cam in CAMERAS:
+            P = getattr(self, f"P_{cam}")
+            if np.linalg.matrix_rank(P[:, :3]) < 3:
+                raise CalibrationError(
+                    f"field 'projective.P_{cam}' = {P.tolist()!r}: left 3×3 block is singular"
+                )
+
+    def camera_matrix(self, camera: str) -> np.ndarray:
+        """P of camera "H" or "V"."""
+        rows_of([camera])
+        return self.P_H if camera == "H" else self.P_V
+
+    def project(self, xyz_m: np.ndarray) -> np.ndarray:
+        """[uH, vH, uV, vV] of points (..., 3)."""
+        return np.concatenate(
+            [project_with(self.P_H, xyz_m), project_with(self.P_V, xyz_m)], axis=-1
+        )
+
+    def jacobian_at(self, xyz_m: np.ndarray) -> np.ndarray:
+        """Stacked (4, 3) derivative of both cameras' projections at one point."""
+        xyz = np.asarray(xyz_m, dtype=np.float64)
+        return np.vstack([_projective_jacobian(self.P_H, xyz), _projective_jacobian(self.P_V, xyz)])
+
+    def triangulate_linear(self, uv_px: np.ndarray) -> np.ndarray:
+        """Linear (DLT) triangulation: the null vector of the 4 × 4 system u P3 − P1 etc."""
+        uv = _as_array("uv_px", uv_px, (4,))
+        A = np.vstack(
+            [
+                uv[0] * self.P_H[2] - self.P_H[0],
+                uv[1] * self.P_H[2] - self.P_H[1],
+                uv[2] * self.P_V[2] - self.P_V[0],
+                uv[3] * self.P_V[2] - self.P_V[1],
+            ]
+        )
+        # Row scaling keeps both cameras equally weighted whatever P's scale.
+        A /= np.linalg.norm(A, axis=1, keepdims=True)
+        _, _, Vt = np.linalg.svd(A)
+        X = Vt[-1]
+        if abs(X[3]) < 1e-15:
+            raise CalibrationError(f"uv = {uv.tolist()!r}: rays are parallel (point at infinity)")
+        return X[:3] / X[3]
+
+    def localise(self, uv_px: np.ndarray) -> np.ndarray:
+        """Linear triangulation followed by Gauss-Newton on the reprojection error."""
+        uv = np.asarray(uv_px, dtype=np.float64)
+        if uv.ndim == 2:
+            return np.array([self.localise(row) for row in uv])
+        x = self.triangulate_linear(uv)
+        if self.refine_iterations > 0:
+            x = solve_rows(self, uv, [0, 1, 2, 3], x, iterations=self.refine_iterations)
+        return x
+
+
+def solve_rows(
+    model: CameraModel,
+    uv_px: np.ndarray,
+    rows: Sequence[int],
+    xyz0_m: np.ndarray,
+    iterations: int = 5,
+) -> np.ndarray:
+    """Gauss-Newton on the reprojection error of the selected rows, starting from ``xyz0_m``.
+
+    Each step is the minimum-norm least-squares step Δ = (J_r)⁺ (uv_r − h_r(x)); with one
+    camera only (two rows) the axis it cannot see keeps the value of the start point, and for
+    the Jacobian model with all four rows one step from anywhere is Eq. 2 exactly.
+    """
+    idx = list(rows)
+    uv = np.asarray(uv_px, dtype=np.float64)
+    x = np.array(xyz0_m, dtype=np.float64)
+    for _ in range(max(1, iterations)):
+        r = uv[idx] - model.project(x)[idx]
+        Jr = model.jacobian_at(x)[idx]
+        step = np.linalg.pinv(Jr) @ r
+        x = x + step
+        if float(np.linalg.norm(step)) < 1e-12:
+            break
+    return x
+
+
+def observable_axes(model: CameraModel, cameras: Sequence[str], xyz_m: np.ndarray) -> list[bool]:
+    """Which of x, y, z the given cameras determine at ``xyz_m``.
+
+    An axis is known when its unit vector lies mostly (> 75 % of its squared length) in the row
+    space of the cameras' Jacobian: camera H (looking along x) gives y and z, camera V (along
+    z) gives x and y, both give all three.
+    """
+    J = model.jacobian_at(np.asarray(xyz_m, dtype=np.float64))[rows_of(cameras)]
+    _, s, Vt = np.linalg.svd(J)
+    rank = int(np.sum(s > s[0] * 1e-6)) if s.size else 0
+    basis = Vt[:rank]
+    captured = np.sum(basis**2, axis=0)
+    return [bool(c > 0.75) for c in captured]
+
+
+# ---------------------------------------------------------------------------------------
+# Reference positions and error statistics
+
+
+def reference_positions(rig: RigConfig, n: int = 24, margin: float = 0.1) -> np.ndarray:
+    """``n`` positions (n, 3) m spread over the rig's workspace for the reference foci.
+
+    A deterministic Halton sequence (bases 2, 3, 5) fills the workspace shrunk by ``margin``
+    of its extent on each side; low-discrepancy points condition J and both DLTs well and
+    avoid the workspace edges where the cameras' views and the focus quality degrade.
+    """
+    if n < 6:
+        raise CalibrationError(f"n = {n} reference positions: need at least 6 (DLT)")
+    if not 0.0 <= margin < 0.5:
+        raise CalibrationError(f"margin = {margin!r}: must lie in [0, 0.5)")
+    from scipy.stats import qmc
+
+    unit = qmc.Halton(d=3, scramble=False).random(n + 1)[1:]
+    lo = np.array(rig.workspace.min_m)
+    hi = np.array(rig.workspace.max_m)
+    span = hi - lo
+    return lo + margin * span + unit * (1.0 - 2.0 * margin) * span
+
+
+def error_stats(errors: np.ndarray) -> dict[str, float | int]:
+    """RMS, max and count of error vectors (n, d): norms per row (units of the input)."""
+    e = np.asarray(errors, dtype=np.float64)
+    if e.ndim == 1:
+        e = e[:, None]
+    norms = np.linalg.norm(e, axis=1)
+    if norms.size == 0:
+        return {"rms": 0.0, "max": 0.0, "n": 0}
+    return {
+        "rms": float(np.sqrt(np.mean(norms**2))),
+        "max": float(np.max(norms)),
+        "n": int(norms.size),
+    }
+
+
+def fit_projective(xyz_m: np.ndarray, uv_px: np.ndarray, refine: bool = True) -> ProjectiveModel:
+    """Fit P_H and P_V by normalised DLT from the same reference points as J."""
+    uv = np.asarray(uv_px, dtype=np.float64)
+    return ProjectiveModel(
+        fit_dlt(xyz_m, uv[:, 0:2], refine=refine), fit_dlt(xyz_m, uv[:, 2:4], refine=refine)
+    )
+
+
+# ---------------------------------------------------------------------------------------
+# The calibration file
+
+
+@dataclass(frozen=True)
+class ReferencePoint:
+    """One measured point: focus/needle-tip position in {C_T} (m) and its tip centroids (px)."""
+
+    xyz_m: tuple[float, float, float]
+    uv_px: tuple[float, float, float, float]
+    held_out: bool = False
+
+
+@dataclass(frozen=True)
+class CalibrationFile:
+    """Everything a calibration run produced, as written to and read from JSON."""
+
+    rig: str
+    created_utc: str
+    default_model: str
+    jacobian: JacobianModel | None
+    projective: ProjectiveModel | None
+    points: tuple[ReferencePoint, ...] = ()
+    residuals_px: dict[str, dict[str, float | int]] = field(default_factory=dict)
+    holdout_m: dict[str, dict[str, float | int]] = field(default_factory=dict)
+    notes: str = ""
+
+    def model(self, name: str | None = None) -> CameraModel:
+        """The named model ("jacobian" or "projective"; default: ``default_model``)."""
+        which = name or self.default_model
+        if which not in MODEL_NAMES:
+            raise CalibrationError(f"model = {which!r}: must be one of {', '.join(MODEL_NAMES)}")
+        m = self.jacobian if which == "jacobian" else self.projective
+        if m is None:
+            raise CalibrationError(f"model = {which!r}: this calibration file does not hold it")
+        return m
+
+    def summary(self) -> str:
+        """Human-readable report: J in px/µm, residuals (px) and held-out error (µm)."""
+        lines = [f"calibration for rig '{self.rig}', {self.created_utc}, default {self.default_model}"]
+        n_fit = sum(not p.held_out for p in self.points)
+        n_hold = sum(p.held_out for p in self.points)
+        lines.append(f"points: {n_fit} fitted, {n_hold} held out")
+        if self.jacobian is not None:
+            lines.append("J (px/µm), rows uH vH uV vV:")
+            for row in self.jacobian.jacobian_px_per_m * 1e-6:
+                lines.append("  " + " ".join(f"{v:+.4f}" for v in row))
+            ref = self.jacobian.reference_xyz_m * 1e3
+            ruv = self.jacobian.reference_uv_px
+            lines.append(
+                f"reference centroid {ref.round(3).tolist()} mm; H {ruv[:2].round(1).tolist()} px;"
+                f" V {ruv[2:].round(1).tolist()} px"
+            )
+        for name in MODEL_NAMES:
+            if name in self.residuals_px:
+                r = self.residuals_px[name]
+                lines.append(f"{name}: fit residual RMS {r['rms']:.2f} px, max {r['max']:.2f} px")
+            if name in self.holdout_m:
+                h = self.holdout_m[name]
+                lines.append(
+                    f"{name}: held-out localisation error RMS {h['rms'] * 1e6:.1f} µm, "
+                    f"max {h['max'] * 1e6:.1f} µm over {h['n']} points"
+                )
+        return "\n".join(lines)
+
+    # --- serialisation -----------------------------------------------------------------
+
+    def to_dict(self) -> dict[str, Any]:
+        """The JSON document (plain Python types)."""
+        doc: dict[str, Any] = {
+            "format": FORMAT_NAME,
+            "format_version": FORMAT_VERSION,
+            "rig": self.rig,
+            "created_utc": self.created_utc,
+            "default_model": self.default_model,
+            "models": {},
+            "points": [
+                {"xyz_m": list(p.xyz_m), "uv_px": list(p.uv_px), "held_out": p.held_out}
+                for p in self.points
+            ],
+            "residuals_px": self.residuals_px,
+            "holdout_m": self.holdout_m,
+            "notes": self.notes,
+        }
+        if self.jacobian is not None:
+            doc["models"]["jacobian"] = {
+                "jacobian_px_per_m": self.jacobian.jacobian_px_per_m.tolist(),
+                "reference_xyz_m": self.jacobian.reference_xyz_m.tolist(),
+                "reference_uv_px": self.jacobian.reference_uv_px.tolist(),
+            }
+        if self.projective is not None:
+            doc["models"]["projective"] = {
+                "P_H": self.projective.P_H.tolist(),
+                "P_V": self.projective.P_V.tolist(),
+            }
+        return doc
+
+    def to_json(self) -> str:
+        """Indented JSON text."""
+        return json.dumps(self.to_dict(), indent=2)
+
+    def save(self, path: str | Path) -> None:
+        """Write the JSON file (atomically: temp file then rename)."""
+        p = Path(path)
+        tmp = p.with_suffix(p.suffix + ".tmp")
+        tmp.write_text(self.to_json() + "\n", encoding="utf-8")
+        tmp.replace(p)
+
+
+def _field(doc: dict[str, Any], key: str, kind: type | tuple[type, ...], where: str) -> Any:
+    """doc[key] checked to be of ``kind``, else an error naming ``where.key`` and the value."""
+    name = f"{where}{key}"
+    if key not in doc:
+        raise CalibrationError(f"field '{name}' is missing")
+    value = doc[key]
+    if isinstance(value, bool) and kind is not bool and bool not in (
+        kind if isinstance(kind, tuple) else (kind,)
+    ):
+        raise CalibrationError(f"field '{name}' = {value!r}: wrong type")
+    if not isinstance(value, kind):
+        raise CalibrationError(f"field '{name}' = {value!r}: wrong type")
+    return value
+
+
+def _stats_table(doc: dict[str, Any], key: str) -> dict[str, dict[str, float | int]]:
+    """Validate a {model: {rms, max, n}} table."""
+    table = _field(doc, key, dict, "")
+    out: dict[str, dict[str, float | int]] = {}
+    for model, stats in table.items():
+        where = f"{key}.{model}"
+        if model not in MODEL_NAMES:
+            raise CalibrationError(f"field '{where}': unknown model {model!r}")
+        if not isinstance(stats, dict):
+            raise CalibrationError(f"field '{where}' = {stats!r}: expected a table")
+        entry: dict[str, float | int] = {}
+        for k in ("rms", "max"):
+            v = _field(stats, k, (int, float), where + ".")
+            if not math.isfinite(v) or v < 0:
+                raise CalibrationError(f"field '{where}.{k}' = {v!r}: must be finite and ≥ 0")
+            entry[k] = float(v)
+        n = _field(stats, "n", int, where + ".")
+        if n < 0:
+            raise CalibrationError(f"field '{where}.n' = {n!r}: must be ≥ 0")
+        entry["n"] = n
+        out[model] = entry
+    return out
+
+
+def calibration_from_dict(doc: Any, expected_rig: str | None = None) -> CalibrationFile:
+    """Validate a parsed calibration document. ``expected_rig``: refuse files for another rig."""
+    if not isinstance(doc, dict):
+        raise CalibrationError(f"calibration document = {type(doc).__name__}: expected a JSON object")
+    fmt = _field(doc, "format", str, "")
+    if fmt != FORMAT_NAME:
+        raise CalibrationError(f"field 'format' = {fmt!r}: expected {FORMAT_NAME!r}")
+    version = _field(doc, "format_version", int, "")
+    if version != FORMAT_VERSION:
+        raise CalibrationError(
+            f"field 'format_version' = {version!r}: this reader understands {FORMAT_VERSION}"
+        )
+    rig = _field(doc, "rig", str, "")
+    if expected_rig is not None and rig != expected_rig:
+        raise CalibrationError(
+            f"field 'rig' = {rig!r}: this calibration belongs to another rig (expected "
+            f"{expected_rig!r})"
+        )
+    created = _field(doc, "created_utc", str, "")
+    try:
+        _dt.datetime.fromisoformat(created)
+    except ValueError as exc:
+        raise CalibrationError(f"field 'created_utc' = {created!r}: not an ISO 8601 date") from exc
+    default_model = _field(doc, "default_model", str, "")
+    if default_model not in MODEL_NAMES:
+        raise CalibrationError(
+            f"field 'default_model' = {default_model!r}: must be one of {', '.join(MODEL_NAMES)}"
+        )
+    models = _field(doc, "models", dict, "")
+    for key in models:
+        if key not in MODEL_NAMES:
+            raise CalibrationError(f"field 'models.{key}': unknown model")
+    jac: JacobianModel | None = None
+    proj: ProjectiveModel | None = None
+    if "jacobian" in models:
+        m = _field(models, "jacobian", dict, "models.")
+        jac = JacobianModel(
+            _as_array(
+                "models.jacobian.jacobian_px_per_m",
+                _field(m, "jacobian_px_per_m", list, "models.jacobian."),
+                (4, 3),
+            ),
+            _as_array(
+                "models.jacobian.reference_xyz_m",
+                _field(m, "reference_xyz_m", list, "models.jacobian."),
+                (3,),
+            ),
+            _as_array(
+                "models.jacobian.reference_uv_px",
+                _field(m, "reference_uv_px", list, "models.jacobian."),
+                (4,),
+            ),
+        )
+    if "projective" in models:
+        m = _field(models, "projective", dict, "models.")
+        proj = ProjectiveModel(
+            _as_array("models.projective.P_H", _field(m, "P_H", list, "models.projective."), (3, 4)),
+            _as_array("models.projective.P_V", _field(m, "P_V", list, "models.projective."), (3, 4)),
+        )
+    if (jac if default_model == "jacobian" else proj) is None:
+        raise CalibrationError(
+            f"field 'default_model' = {default_model!r}: no such entry under 'models'"
+        )
+    points: list[ReferencePoint] = []
+    for i, p in enumerate(_field(doc, "points", list, "")):
+        where = f"points[{i}]"
+        if not isinstance(p, dict):
+            raise CalibrationError(f"field '{where}' = {p!r}: expected a table")
+        xyz = _as_array(where + ".xyz_m", _field(p, "xyz_m", list, where + "."), (3,))
+        uv = _as_array(where + ".uv_px", _field(p, "uv_px", list, where + "."), (4,))
+        held = _field(p, "held_out", bool, where + ".")
+        points.append(ReferencePoint(tuple(xyz.tolist()), tuple(uv.tolist()), held))  # type: ignore[arg-type]
+    notes = doc.get("notes", "")
+    if not isinstance(notes, str):
+        raise CalibrationError(f"field 'notes' = {notes!r}: wrong type")
+    return CalibrationFile(
+        rig=rig,
+        created_utc=created,
+        default_model=default_model,
+        jacobian=jac,
+        projective=proj,
+        points=tuple(points),
+        residuals_px=_stats_table(doc, "residuals_px"),
+        holdout_m=_stats_table(doc, "holdout_m"),
+        notes=notes,
+    )
+
+
+def calibration_from_json(text: str, expected_rig: str | None = None) -> CalibrationFile:
+    """Parse and validate calibration JSON text."""
+    try:
+        doc = json.loads(text)
+    except json.JSONDecodeError as exc:
+        raise CalibrationError(f"calibration is not valid JSON: {exc}") from exc
+    return calibration_from_dict(doc, expected_rig)
+
+
+def load_calibration(path: str | Path, rig: RigConfig | str | None = None) -> CalibrationFile:
+    """Read a calibration file; with ``rig`` given, refuse a file made for another rig."""
+    p = Path(path)
+    try:
+        text = p.read_text(encoding="utf-8")
+    except FileNotFoundError as exc:
+        raise CalibrationError(f"{p}: calibration file not found") from exc
+    expected = rig.name if isinstance(rig, RigConfig) else rig
+    try:
+        return calibration_from_json(text, expected)
+    except CalibrationError as exc:
+        raise CalibrationError(f"{p}: {exc}") from exc
+
+
+def prior_calibration(rig: RigConfig) -> CalibrationFile:
+    """The paper's J (Eq. 5) as a calibration, for a rig that was not calibrated yet."""
+    return CalibrationFile(
+        rig=rig.name,
+        created_utc=_dt.datetime.now(_dt.UTC).isoformat(timespec="seconds"),
+        default_model="jacobian",
+        jacobian=JacobianModel.from_prior(rig),
+        projective=None,
+        notes="prior: the paper's Eq. 5, not measured on this rig",
+    )
+
+
+def calibrate_from_points(
+    rig: RigConfig,
+    points: Sequence[ReferencePoint],
+    default_model: str = "projective",
+    refine: bool = True,
+    notes: str = "",
+) -> CalibrationFile:
+    """Fit both models on the points not held out; report fit residuals (px, reprojection)
+    and the localisation error (m) on the held-out points against their stage positions."""
+    if default_model not in MODEL_NAMES:
+        raise CalibrationError(
+            f"default_model = {default_model!r}: must be one of {', '.join(MODEL_NAMES)}"
+        )
+    fit = [p for p in points if not p.held_out]
+    hold = [p for p in points if p.held_out]
+    xyz = np.array([p.xyz_m for p in fit], dtype=np.float64).reshape(-1, 3)
+    uv = np.array([p.uv_px for p in fit], dtype=np.float64).reshape(-1, 4)
+    jac = fit_jacobian(xyz, uv)
+    proj = fit_projective(xyz, uv, refine=refine) if len(fit) >= 6 else None
+    if proj is None and default_model == "projective":
+        raise CalibrationError(f"n = {len(fit)} fitted points: the projective model needs ≥ 6")
+    residuals: dict[str, dict[str, float | int]] = {"jacobian": error_stats(jac.project(xyz) - uv)}
+    holdout: dict[str, dict[str, float | int]] = {}
+    models: list[CameraModel] = [jac] + ([proj] if proj is not None else [])
+    if proj is not None:
+        residuals["projective"] = error_stats(proj.project(xyz) - uv)
+    if hold:
+        hxyz = np.array([p.xyz_m for p in hold], dtype=np.float64)
+        huv = np.array([p.uv_px for p in hold], dtype=np.float64)
+        for m in models:
+            holdout[m.name] = error_stats(m.localise(huv) - hxyz)
+    return CalibrationFile(
+        rig=rig.name,
+        created_utc=_dt.datetime.now(_dt.UTC).isoformat(timespec="seconds"),
+        default_model=default_model,
+        jacobian=jac,
+        projective=proj,
+        points=tuple(points),
+        residuals_px=residuals,
+        holdout_m=holdout,
+        notes=notes,
+    )
