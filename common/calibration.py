@@ -59,7 +59,9 @@ def _as_array(name: str, value: Any, shape: tuple[int, ...]) -> np.ndarray:
     except (TypeError, ValueError) as exc:
         raise CalibrationError(f"field '{name}' = {value!r}: not numeric") from exc
     if arr.shape != shape:
-        raise CalibrationError(f"field '{name}' = {value!r}: expected shape {shape}, got {arr.shape}")
+        raise CalibrationError(
+            f"field '{name}' = {value!r}: expected shape {shape}, got {arr.shape}"
+        )
     if not np.all(np.isfinite(arr)):
         raise CalibrationError(f"field '{name}' = {value!r}: must be finite")
     return arr
@@ -238,7 +240,7 @@ def fit_dlt(xyz_m: np.ndarray, uv_px: np.ndarray, refine: bool = True) -> np.nda
     _, _, Vt = np.linalg.svd(A)
     Pn = Vt[-1].reshape(3, 4)
     P = np.linalg.inv(T2) @ Pn @ T3
-    P = _normalise_P(P, xyz)
+    P = _fix_camera_scale(P, xyz)
     if refine:
         from scipy.optimize import least_squares
 
@@ -249,11 +251,11 @@ def fit_dlt(xyz_m: np.ndarray, uv_px: np.ndarray, refine: bool = True) -> np.nda
         sol = least_squares(
             lambda q: residual(q * scale), np.ones(12), method="lm", xtol=1e-12, ftol=1e-12
         )
-        P = _normalise_P((sol.x * scale).reshape(3, 4), xyz)
+        P = _fix_camera_scale((sol.x * scale).reshape(3, 4), xyz)
     return P
 
 
-def _normalise_P(P: np.ndarray, xyz: np.ndarray) -> np.ndarray:
+def _fix_camera_scale(P: np.ndarray, xyz: np.ndarray) -> np.ndarray:
     """Fix the projective scale: |P[2, :3]| = 1 and w > 0 at the points' centroid."""
     norm = float(np.linalg.norm(P[2, :3]))
     if norm <= 0.0:
@@ -463,7 +465,10 @@ class CalibrationFile:
 
     def summary(self) -> str:
         """Human-readable report: J in px/µm, residuals (px) and held-out error (µm)."""
-        lines = [f"calibration for rig '{self.rig}', {self.created_utc}, default {self.default_model}"]
+        lines = [
+            f"calibration for rig '{self.rig}', {self.created_utc}, "
+            f"default model {self.default_model}"
+        ]
         n_fit = sum(not p.held_out for p in self.points)
         n_hold = sum(p.held_out for p in self.points)
         lines.append(f"points: {n_fit} fitted, {n_hold} held out")
@@ -539,11 +544,9 @@ def _field(doc: dict[str, Any], key: str, kind: type | tuple[type, ...], where: 
     if key not in doc:
         raise CalibrationError(f"field '{name}' is missing")
     value = doc[key]
-    if isinstance(value, bool) and kind is not bool and bool not in (
-        kind if isinstance(kind, tuple) else (kind,)
-    ):
-        raise CalibrationError(f"field '{name}' = {value!r}: wrong type")
-    if not isinstance(value, kind):
+    kinds = kind if isinstance(kind, tuple) else (kind,)
+    # JSON true/false must not pass as a number (bool is an int subclass in Python).
+    if not isinstance(value, kinds) or (isinstance(value, bool) and bool not in kinds):
         raise CalibrationError(f"field '{name}' = {value!r}: wrong type")
     return value
 
@@ -575,7 +578,9 @@ def _stats_table(doc: dict[str, Any], key: str) -> dict[str, dict[str, float | i
 def calibration_from_dict(doc: Any, expected_rig: str | None = None) -> CalibrationFile:
     """Validate a parsed calibration document. ``expected_rig``: refuse files for another rig."""
     if not isinstance(doc, dict):
-        raise CalibrationError(f"calibration document = {type(doc).__name__}: expected a JSON object")
+        raise CalibrationError(
+            f"calibration document = {type(doc).__name__}: expected a JSON object"
+        )
     fmt = _field(doc, "format", str, "")
     if fmt != FORMAT_NAME:
         raise CalibrationError(f"field 'format' = {fmt!r}: expected {FORMAT_NAME!r}")
@@ -627,9 +632,10 @@ def calibration_from_dict(doc: Any, expected_rig: str | None = None) -> Calibrat
         )
     if "projective" in models:
         m = _field(models, "projective", dict, "models.")
+        where = "models.projective."
         proj = ProjectiveModel(
-            _as_array("models.projective.P_H", _field(m, "P_H", list, "models.projective."), (3, 4)),
-            _as_array("models.projective.P_V", _field(m, "P_V", list, "models.projective."), (3, 4)),
+            _as_array(where + "P_H", _field(m, "P_H", list, where), (3, 4)),
+            _as_array(where + "P_V", _field(m, "P_V", list, where), (3, 4)),
         )
     if (jac if default_model == "jacobian" else proj) is None:
         raise CalibrationError(
