@@ -1,0 +1,229 @@
+"""Trap synthesis: phase-only holograms (N,) rad in element order for each trap kind.
+
+Kinds (``TRAP_KINDS``) and their parameters (all optional; unknown ones are refused):
+
+- ``focus``: single focus by the paper's Eq. 3, φ_i = 2π − mod(−k d_i, 2π) = (k d_i) mod 2π,
+  d_i = |c_i − P|. Traps negative-contrast particles (PDMS, f1 < 0) at the pressure maximum.
+- ``octahedron``: the paper's octahedral trap by spatial multiplexing (SM): six vertices
+  P ± (D/2) e_x, P ± (D/2) e_y, P ± (D/2) e_z; the array split into 2 × 3 blocks, element
+  (ix, iy) serving vertex g = (ix mod 2) + 2 (iy mod 3) in that order (+x, −x, +y, −y, +z, −z)
+  with φ_i = (k |c_i − V_g| + δ_g) mod 2π. The group phase offsets δ_g and the diameter D are
+  the tuned defaults of :mod:`common.acoustics.octahedron_tuning` (stored in
+  ``octahedron_tuned.json``). Params: ``diameter_m``, ``offsets_rad`` (6 numbers).
+- ``octahedron-paper``: the paper's plain version, D = 2.4 mm, all δ_g = 0. Param: ``diameter_m``.
+- ``vortex``: focus plus a helical phase ``charge`` · atan2(y_i − P_y, x_i − P_x)
+  (topological charge 1 by default). Param: ``charge`` (non-zero integer).
+- ``twin``: focus plus π on the half of the array with x_i > P_x (``axis`` "x") or y_i > P_y
+  (``axis`` "y"): two lobes with a null plane through P. Param: ``axis``.
+- ``ib``: iterative backpropagation (:mod:`common.acoustics.solver`) for foci and nulls given
+  as offsets from P (m). Params: ``foci_m`` (default: the six octahedron vertices of
+  ``diameter_m``, default 2.4 mm), ``amplitudes``, ``nulls_m`` (default [[0, 0, 0]]),
+  ``iterations`` (30), ``time_budget_s`` (0.005).
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from functools import lru_cache
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from common.acoustics.geometry import ArrayGeometry
+from common.acoustics.solver import iterative_backpropagation
+
+TWO_PI = 2.0 * math.pi
+PAPER_OCTAHEDRON_DIAMETER_M = 2.4e-3
+TUNED_FILE = Path(__file__).with_name("octahedron_tuned.json")
+
+TRAP_KINDS: dict[str, frozenset[str]] = {
+    "focus": frozenset(),
+    "octahedron": frozenset({"diameter_m", "offsets_rad"}),
+    "octahedron-paper": frozenset({"diameter_m"}),
+    "vortex": frozenset({"charge"}),
+    "twin": frozenset({"axis"}),
+    "ib": frozenset(
+        {"foci_m", "amplitudes", "nulls_m", "iterations", "time_budget_s", "diameter_m"}
+    ),
+}
+
+# Unit vectors of the six octahedron vertices, in group order g = 0..5.
+VERTEX_DIRECTIONS = np.array(
+    [[1, 0, 0], [-1, 0, 0], [0, 1, 0], [0, -1, 0], [0, 0, 1], [0, 0, -1]], dtype=float
+)
+
+
+class TrapError(ValueError):
+    """A trap request is malformed: the message names the field and the bad value."""
+
+
+@lru_cache(maxsize=1)
+def tuned_octahedron() -> tuple[float, tuple[float, ...]]:
+    """(diameter_m, offsets_rad[6]) of the tuned octahedral trap, from ``octahedron_tuned.json``."""
+    data = json.loads(TUNED_FILE.read_text(encoding="utf-8"))
+    diameter = float(data["diameter_m"])
+    offsets = tuple(float(v) for v in data["offsets_rad"])
+    if len(offsets) != 6:
+        raise TrapError(f"{TUNED_FILE}: field 'offsets_rad' has {len(offsets)} values, need 6")
+    return diameter, offsets
+
+
+def check_position(position_m: np.ndarray | list[float] | tuple[float, ...]) -> np.ndarray:
+    """Validate a trap position: 3 finite coordinates in metres with z > 0."""
+    pos = np.asarray(position_m, dtype=float)
+    if pos.shape != (3,) or not np.all(np.isfinite(pos)):
+        raise TrapError(f"position_m = {position_m!r}: expected 3 finite coordinates in metres")
+    if pos[2] <= 0:
+        raise TrapError(f"position_m = {position_m!r}: z must be > 0 (in front of the array)")
+    return pos
+
+
+def _number(kind: str, name: str, value: Any, lo: float, hi: float) -> float:
+    if isinstance(value, bool) or not isinstance(value, int | float) or not math.isfinite(value):
+        raise TrapError(f"trap '{kind}': parameter '{name}' = {value!r}: expected a number")
+    if not lo <= value <= hi:
+        raise TrapError(f"trap '{kind}': parameter '{name}' = {value!r}: must lie in [{lo}, {hi}]")
+    return float(value)
+
+
+def _points(kind: str, name: str, value: Any, allow_empty: bool) -> np.ndarray:
+    try:
+        a = np.asarray(value, dtype=float)
+    except (TypeError, ValueError) as exc:
+        raise TrapError(f"trap '{kind}': parameter '{name}' = {value!r}: not numeric") from exc
+    if a.size == 0 and allow_empty:
+        return np.zeros((0, 3))
+    if a.ndim != 2 or a.shape[1] != 3 or a.shape[0] == 0 or a.shape[0] > 64:
+        raise TrapError(
+            f"trap '{kind}': parameter '{name}' = {value!r}: expected 1-64 offsets [dx, dy, dz] (m)"
+        )
+    if not np.all(np.isfinite(a)) or np.max(np.abs(a)) > 0.02:
+        raise TrapError(
+            f"trap '{kind}': parameter '{name}' = {value!r}: offsets must be finite and ≤ 20 mm"
+        )
+    return a
+
+
+def focus_phases(geom: ArrayGeometry, point_m: np.ndarray) -> np.ndarray:
+    """Eq. 3: φ_i = 2π − mod(−k d_i, 2π), which equals (k d_i) mod 2π; rad in [0, 2π)."""
+    d = geom.centres_m - point_m
+    dist = np.sqrt(np.einsum("nc,nc->n", d, d))
+    return np.mod(geom.wavenumber_rad_m * dist, TWO_PI)
+
+
+@lru_cache(maxsize=8)
+def _groups(nx: int, ny: int) -> np.ndarray:
+    ix, iy = np.meshgrid(np.arange(nx), np.arange(ny), indexing="xy")
+    return ((ix % 2) + 2 * (iy % 3)).ravel()
+
+
+def octahedron_groups(geom: ArrayGeometry) -> np.ndarray:
+    """Vertex index g (N,) of each element: g = (ix mod 2) + 2 (iy mod 3) (2 × 3 SM blocks)."""
+    return _groups(geom.nx, geom.ny)
+
+
+def octahedron_vertices(position_m: np.ndarray, diameter_m: float) -> np.ndarray:
+    """The six vertices (6, 3) m on the sphere of ``diameter_m`` around ``position_m``."""
+    return np.asarray(position_m, dtype=float)[None, :] + 0.5 * diameter_m * VERTEX_DIRECTIONS
+
+
+def octahedron_phases(
+    geom: ArrayGeometry,
+    position_m: np.ndarray,
+    diameter_m: float,
+    offsets_rad: np.ndarray | tuple[float, ...],
+) -> np.ndarray:
+    """Spatially multiplexed octahedral trap: φ_i = (k |c_i − V_g(i)| + δ_g(i)) mod 2π (Eq. 3
+    per group plus the group's phase offset)."""
+    groups = octahedron_groups(geom)
+    targets = octahedron_vertices(position_m, diameter_m)[groups]
+    d = geom.centres_m - targets
+    dist = np.sqrt(np.einsum("nc,nc->n", d, d))
+    return np.mod(geom.wavenumber_rad_m * dist + np.asarray(offsets_rad)[groups], TWO_PI)
+
+
+def synthesize(
+    kind: str,
+    geom: ArrayGeometry,
+    position_m: np.ndarray | list[float] | tuple[float, ...],
+    params: dict[str, Any] | None = None,
+) -> np.ndarray:
+    """Phases (N,) rad in [0, 2π), element order, for a trap of ``kind`` centred at
+    ``position_m`` (m, {C_T}); ``params`` as listed in the module doc. Raises :class:`TrapError`
+    naming the bad field."""
+    if kind not in TRAP_KINDS:
+        raise TrapError(f"trap kind = {kind!r}: must be one of {', '.join(TRAP_KINDS)}")
+    prm = {} if params is None else dict(params)
+    unknown = sorted(set(prm) - TRAP_KINDS[kind])
+    if unknown:
+        allowed = ", ".join(sorted(TRAP_KINDS[kind])) or "none"
+        raise TrapError(f"trap '{kind}': unknown parameter '{unknown[0]}' (allowed: {allowed})")
+    pos = check_position(position_m)
+
+    if kind == "focus":
+        return focus_phases(geom, pos)
+    if kind in ("octahedron", "octahedron-paper"):
+        if kind == "octahedron":
+            diameter, offsets = tuned_octahedron()
+        else:
+            diameter, offsets = PAPER_OCTAHEDRON_DIAMETER_M, (0.0,) * 6
+        if "diameter_m" in prm:
+            diameter = _number(kind, "diameter_m", prm["diameter_m"], 2e-4, 1e-2)
+        if "offsets_rad" in prm:
+            raw = prm["offsets_rad"]
+            if not isinstance(raw, list | tuple | np.ndarray) or len(raw) != 6:
+                raise TrapError(f"trap '{kind}': parameter 'offsets_rad' = {raw!r}: need 6 numbers")
+            offsets = tuple(_number(kind, "offsets_rad", v, -100.0, 100.0) for v in raw)
+        return octahedron_phases(geom, pos, diameter, offsets)
+    if kind == "vortex":
+        charge = prm.get("charge", 1)
+        if isinstance(charge, bool) or not isinstance(charge, int | np.integer) or charge == 0:
+            raise TrapError(f"trap 'vortex': parameter 'charge' = {charge!r}: non-zero integer")
+        if abs(charge) > 16:
+            raise TrapError(f"trap 'vortex': parameter 'charge' = {charge!r}: |charge| ≤ 16")
+        c = geom.centres_m
+        helix = charge * np.arctan2(c[:, 1] - pos[1], c[:, 0] - pos[0])
+        return np.mod(focus_phases(geom, pos) + helix, TWO_PI)
+    if kind == "twin":
+        axis = prm.get("axis", "x")
+        if axis not in ("x", "y"):
+            raise TrapError(f"trap 'twin': parameter 'axis' = {axis!r}: must be x or y")
+        a = 0 if axis == "x" else 1
+        half = geom.centres_m[:, a] > pos[a]
+        return np.mod(focus_phases(geom, pos) + np.pi * half, TWO_PI)
+    # kind == "ib"
+    diameter = _number(
+        kind, "diameter_m", prm.get("diameter_m", PAPER_OCTAHEDRON_DIAMETER_M), 2e-4, 1e-2
+    )
+    foci = (
+        _points(kind, "foci_m", prm["foci_m"], allow_empty=False)
+        if "foci_m" in prm
+        else 0.5 * diameter * VERTEX_DIRECTIONS
+    )
+    nulls = _points(kind, "nulls_m", prm.get("nulls_m", [[0.0, 0.0, 0.0]]), allow_empty=True)
+    amplitudes = None
+    if "amplitudes" in prm:
+        raw = prm["amplitudes"]
+        if not isinstance(raw, list | tuple | np.ndarray) or len(raw) != foci.shape[0]:
+            raise TrapError(
+                f"trap 'ib': parameter 'amplitudes' = {raw!r}: need {foci.shape[0]} numbers"
+            )
+        amplitudes = np.array([_number(kind, "amplitudes", v, 1e-6, 1e6) for v in raw])
+    iterations = prm.get("iterations", 30)
+    if (
+        isinstance(iterations, bool)
+        or not isinstance(iterations, int)
+        or not 1 <= iterations <= 1000
+    ):
+        raise TrapError(f"trap 'ib': parameter 'iterations' = {iterations!r}: integer in [1, 1000]")
+    budget = _number(kind, "time_budget_s", prm.get("time_budget_s", 5e-3), 1e-5, 10.0)
+    if np.min((pos[None, :] + foci)[:, 2]) <= 0 or (
+        nulls.shape[0] and np.min((pos[None, :] + nulls)[:, 2]) <= 0
+    ):
+        raise TrapError(f"trap 'ib': foci_m/nulls_m around {pos.tolist()} reach z ≤ 0")
+    phases, _ = iterative_backpropagation(
+        geom, pos[None, :] + foci, amplitudes, pos[None, :] + nulls, iterations, budget
+    )
+    return phases
