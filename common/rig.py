@@ -175,8 +175,11 @@ _RULES: dict[str, Any] = {
 }
 
 
-def _check_value(where: str, dotted: str, value: Any, default: Any) -> Any:
-    """Coerce ``value`` to the type of ``default`` and check it against _RULES[dotted]."""
+def _check_value(
+    where: str, dotted: str, value: Any, default: Any, rules: dict[str, Any] | None = None
+) -> Any:
+    """Coerce ``value`` to the type of ``default`` and check it against the rule for
+    ``dotted`` (from ``rules``, keyed by the bare field name, else the rig's _RULES)."""
     import re
 
     def bad(why: str) -> ConfigError:
@@ -204,13 +207,15 @@ def _check_value(where: str, dotted: str, value: Any, default: Any) -> Any:
         if not isinstance(value, list | tuple) or len(value) != len(default):
             raise bad(f"expected a list of {len(default)} items")
         out = tuple(
-            _check_value(where, f"{dotted}[{i}]", v, d)
+            _check_value(where, f"{dotted}[{i}]", v, d, rules)
             for i, (v, d) in enumerate(zip(value, default, strict=True))
         )
         return out
     else:  # pragma: no cover - programming error
         raise TypeError(f"unsupported default type for {dotted}")
-    rule = _RULES.get(dotted)
+    rule = (rules or {}).get(dotted.rsplit(".", 1)[-1].split("[")[0]) if rules else None
+    if rule is None:
+        rule = _RULES.get(dotted)
     if isinstance(rule, tuple) and rule and isinstance(rule[0], str):
         if out not in rule:
             raise bad(f"must be one of {', '.join(rule)}")
@@ -223,8 +228,10 @@ def _check_value(where: str, dotted: str, value: Any, default: Any) -> Any:
     return out
 
 
-def _build(cls: type, data: dict[str, Any], where: str, prefix: str) -> Any:
-    """Build dataclass ``cls`` from a TOML table, refusing unknown keys."""
+def build_config(cls: type, data: dict[str, Any], where: str, prefix: str = "") -> Any:
+    """Build the (frozen) dataclass ``cls`` from a TOML table, refusing unknown keys and
+    checking every value against its default's type and the rules in ``_RULES`` (or the
+    class's own ``RULES`` map, for service configs). Used for the rig and every service."""
     if not isinstance(data, dict):
         raise ConfigError(f"{where}: section '{prefix.rstrip('.')}' = {data!r}: expected a table")
     known = {f.name: f for f in fields(cls)}
@@ -241,9 +248,10 @@ def _build(cls: type, data: dict[str, Any], where: str, prefix: str) -> Any:
             continue
         dotted = f"{prefix}{name}"
         if hasattr(default, "__dataclass_fields__"):
-            kwargs[name] = _build(type(default), data[name], where, dotted + ".")
+            kwargs[name] = build_config(type(default), data[name], where, dotted + ".")
         else:
-            kwargs[name] = _check_value(where, dotted, data[name], default)
+            rules = getattr(cls, "RULES", None)
+            kwargs[name] = _check_value(where, dotted, data[name], default, rules)
     obj = cls(**kwargs)
     _cross_check(obj, where, prefix)
     return obj
@@ -306,7 +314,7 @@ def apply_overrides(data: dict[str, Any], overrides: list[str]) -> dict[str, Any
 
 def rig_from_dict(data: dict[str, Any], where: str = "<dict>") -> RigConfig:
     """Validate a raw table (as TOML gives it) into a :class:`RigConfig`."""
-    return _build(RigConfig, data, where, "")
+    return build_config(RigConfig, data, where, "")
 
 
 def load_rig(path: str | Path | None = None, overrides: list[str] | None = None) -> RigConfig:
@@ -314,7 +322,20 @@ def load_rig(path: str | Path | None = None, overrides: list[str] | None = None)
 
     Raises :class:`ConfigError` naming the file, the field and the bad value.
     """
-    p = Path(path) if path is not None else DEFAULT_RIG_FILE
+    return load_config(RigConfig, path if path is not None else DEFAULT_RIG_FILE, overrides)
+
+
+def load_config(cls: type, path: str | Path | None, overrides: list[str] | None = None) -> Any:
+    """Load TOML file ``path`` (or only defaults when None) into dataclass ``cls``, applying
+    ``section.field=value`` overrides; every value validated, errors name file/field/value."""
+    if path is None:
+        raw: dict[str, Any] = {}
+        where = f"<defaults of {cls.__name__}>"
+        if overrides:
+            raw = apply_overrides(raw, overrides)
+            where += " (with overrides " + ", ".join(overrides) + ")"
+        return build_config(cls, raw, where)
+    p = Path(path)
     try:
         raw = tomllib.loads(p.read_text(encoding="utf-8"))
     except FileNotFoundError as exc:
@@ -325,4 +346,4 @@ def load_rig(path: str | Path | None = None, overrides: list[str] | None = None)
     if overrides:
         raw = apply_overrides(raw, overrides)
         where += " (with overrides " + ", ".join(overrides) + ")"
-    return rig_from_dict(raw, where)
+    return build_config(cls, raw, where)

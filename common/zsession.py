@@ -1,0 +1,94 @@
+"""The Zenoh session factory: every process opens its session here (ARCHITECTURE §4).
+
+Loads a JSON5 config from ``deploy/zenoh/`` (``peer.json5`` for services, ``router.json5``
+for the router), applies endpoint overrides from flags, and refuses any configuration that
+enables multicast scouting: this project never multicasts, so a config that forgets to
+switch it off gets it switched off, and one that switches it on is an error.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Any
+
+import json5
+import zenoh
+
+ZENOH_DIR = Path(__file__).resolve().parent.parent / "deploy" / "zenoh"
+PEER_CONFIG = ZENOH_DIR / "peer.json5"
+ROUTER_CONFIG = ZENOH_DIR / "router.json5"
+
+
+class ZenohConfigError(ValueError):
+    """A Zenoh config file is unreadable or unsafe (multicast scouting on)."""
+
+
+def read_config(path: str | Path) -> dict[str, Any]:
+    """Parse a JSON5 Zenoh config into a dict, checking that multicast scouting is off."""
+    p = Path(path)
+    try:
+        data = json5.loads(p.read_text(encoding="utf-8"))
+    except FileNotFoundError as exc:
+        raise ZenohConfigError(f"{p}: Zenoh config not found") from exc
+    except ValueError as exc:
+        raise ZenohConfigError(f"{p}: not valid JSON5: {exc}") from exc
+    if not isinstance(data, dict):
+        raise ZenohConfigError(f"{p}: top level must be an object")
+    check_no_multicast(data, str(p))
+    return data
+
+
+def check_no_multicast(data: dict[str, Any], where: str) -> None:
+    """Raise unless ``scouting.multicast.enabled`` is absent or false."""
+    scouting = data.get("scouting", {}) or {}
+    multicast = scouting.get("multicast", {}) if isinstance(scouting, dict) else {}
+    enabled = multicast.get("enabled", False) if isinstance(multicast, dict) else True
+    if enabled is not False:
+        raise ZenohConfigError(
+            f"{where}: field 'scouting.multicast.enabled' = {enabled!r}: multicast scouting "
+            "must be off in every acoustrap configuration"
+        )
+
+
+def make_config(
+    path: str | Path | None = None,
+    *,
+    mode: str | None = None,
+    connect: list[str] | None = None,
+    listen: list[str] | None = None,
+) -> zenoh.Config:
+    """Build a :class:`zenoh.Config` from a JSON5 file plus endpoint overrides.
+
+    ``connect``/``listen`` replace the file's endpoint lists when given. Multicast scouting is
+    forced off whatever the file says about it (and a file that turns it on is refused).
+    """
+    data = read_config(path or PEER_CONFIG)
+    if mode is not None:
+        data["mode"] = mode
+    if connect is not None:
+        data.setdefault("connect", {})["endpoints"] = list(connect)
+    if listen is not None:
+        data.setdefault("listen", {})["endpoints"] = list(listen)
+    data.setdefault("scouting", {}).setdefault("multicast", {})["enabled"] = False
+    check_no_multicast(data, str(path or PEER_CONFIG))
+    try:
+        return zenoh.Config.from_json5(json.dumps(data))
+    except Exception as exc:
+        raise ZenohConfigError(f"{path or PEER_CONFIG}: Zenoh refused the config: {exc}") from exc
+
+
+def open_session(
+    path: str | Path | None = None,
+    *,
+    mode: str | None = None,
+    connect: list[str] | None = None,
+    listen: list[str] | None = None,
+) -> zenoh.Session:
+    """Open a Zenoh session from a project config (see :func:`make_config`)."""
+    return zenoh.open(make_config(path, mode=mode, connect=connect, listen=listen))
+
+
+def loopback_endpoint(port: int) -> str:
+    """``tcp/127.0.0.1:<port>``: the only kind of endpoint the loopback configs use."""
+    return f"tcp/127.0.0.1:{int(port)}"

@@ -1,0 +1,1 @@
+"""The rig's Zenoh router: the rendezvous every peer connects to (ARCHITECTURE §4)."""
