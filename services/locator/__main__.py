@@ -1,0 +1,167 @@
+"""``python -m services.locator``: pairs H and V detections, localises the particle in {C_T}
+(Eq. 2 or the projective model), tracks it and predicts it at capture + t_dip + t_trans.
+
+Inputs (all on the lead's runtime, ``common/runtime.py``):
+
+- ``camera/*/detection`` (Detection): the image features of both cameras;
+- ``calibration/calibration`` (Calibration): queried once at start (the calibration tool's
+  queryable answers late joiners) and subscribed for updates; or ``calibration_file``;
+- ``controller/trap`` (TrapCommand) and ``gateway/applied`` (Applied): the trap the array
+  drives, the process model's known input while the particle is held;
+- ``timing/estimate`` (TimingEstimate): the prediction horizon.
+
+Outputs: ``locator/state`` (ParticleState) and ``locator/prediction`` (Prediction), each with
+the trigger's trace plus the locator's stamp. Status counters: pairs, single_H/single_V,
+outliers_pair, outliers_track, track_starts, misses, late, refused (bad messages),
+calibration_refused.
+"""
+
+from __future__ import annotations
+
+import sys
+import threading
+import time
+from typing import Any
+
+from common import messages as m
+from common.calibration import (
+    CalibrationError,
+    CalibrationFile,
+    from_message,
+    load_calibration,
+)
+from common.keys import Topic
+from common.rig import ConfigError
+from common.runtime import Service
+from services.locator.core import Locator, LocatorConfig, Output
+
+
+class LocatorService(Service):
+    """Particle localisation, tracking and prediction."""
+
+    NAME = "locator"
+    CONFIG = LocatorConfig
+    TICK_S = 0.02  # releases pairs whose partner never came
+
+    def __init__(self, argv: list[str] | None = None) -> None:
+        super().__init__(argv)
+        # A configured calibration file is read before any Zenoh work: a bad or foreign file
+        # is a configuration error (exit 2, the message names the field and the value).
+        self.file_calibration: CalibrationFile | None = None
+        if self.cfg.calibration_file:
+            try:
+                self.file_calibration = load_calibration(self.cfg.calibration_file, self.rig)
+            except CalibrationError as exc:
+                raise ConfigError(f"field 'calibration_file': {exc}") from exc
+
+    def setup(self) -> None:
+        self.core = Locator(self.rig, self.cfg, count=self.count)
+        self.core_lock = threading.Lock()
+        self.have_calibration = False
+        k = self.keys
+        self.pub_state = self.publisher("locator", Topic.STATE)
+        self.pub_prediction = self.publisher("locator", Topic.PREDICTION)
+        self._initial_calibration()
+        self.subscribe(
+            k.topic("calibration", Topic.CALIBRATION), m.Calibration, self.on_calibration
+        )
+        self.subscribe(k.topic("controller", Topic.TRAP), m.TrapCommand, self.on_trap)
+        self.subscribe(k.topic("gateway", Topic.APPLIED), m.Applied, self.on_applied)
+        self.subscribe(k.topic("timing", Topic.ESTIMATE), m.TimingEstimate, self.on_timing)
+        self.subscribe(k.topic("camera", Topic.DETECTION, "*"), m.Detection, self.on_detection)
+
+    # --- calibration --------------------------------------------------------------------
+
+    def _use(self, cal: CalibrationFile, source: str) -> bool:
+        try:
+            with self.core_lock:
+                self.core.set_calibration(cal, source)
+        except CalibrationError as exc:
+            self.error(f"calibration from {source} refused: {exc}", "calibration_refused")
+            return False
+        self.have_calibration = True
+        self.log.info("calibration from %s: %s", source, cal.summary().replace("\n", "; "))
+        return True
+
+    def _initial_calibration(self) -> None:
+        """The configured file, else the calibration key's queryable, else the prior."""
+        if self.file_calibration is not None:
+            self._use(self.file_calibration, f"file {self.cfg.calibration_file}")
+            return
+        key = self.keys.topic("calibration", Topic.CALIBRATION)
+        if self.cfg.calibration_query_timeout_s > 0:
+            for reply in self.session.get(key, timeout=self.cfg.calibration_query_timeout_s):
+                if reply.ok is None:
+                    continue
+                try:
+                    msg = m.decode(reply.ok.payload.to_bytes(), reply.ok.encoding, m.Calibration)
+                    cal = from_message(msg, self.rig.name)
+                except (m.MessageError, CalibrationError) as exc:
+                    self.error(f"calibration query reply refused: {exc}", "calibration_refused")
+                    continue
+                if self._use(cal, "query"):
+                    return
+        if self.cfg.require_calibration:
+            self.state = "waiting for calibration"
+            self.log.warning("no calibration yet: detections are dropped until one arrives")
+        else:
+            self.log.warning("no calibration received: using the paper's Eq. 5 prior")
+
+    def on_calibration(self, msg: m.Calibration) -> None:
+        try:
+            cal = from_message(msg, self.rig.name)
+        except CalibrationError as exc:
+            self.error(f"calibration message refused: {exc}", "calibration_refused")
+            return
+        if self._use(cal, "topic") and self.state == "waiting for calibration":
+            self.state = "running"
+
+    # --- loop inputs --------------------------------------------------------------------
+
+    def on_trap(self, cmd: m.TrapCommand) -> None:
+        with self.core_lock:
+            self.core.on_trap(cmd)
+
+    def on_applied(self, applied: m.Applied) -> None:
+        with self.core_lock:
+            self.core.on_applied(applied)
+
+    def on_timing(self, est: m.TimingEstimate) -> None:
+        with self.core_lock:
+            self.core.on_timing(est)
+
+    def on_detection(self, det: m.Detection) -> None:
+        if self.cfg.require_calibration and not self.have_calibration:
+            self.count("no_calibration")
+            return
+        with self.core_lock:
+            outs = self.core.on_detection(det, time.time_ns())
+        self._publish(outs)
+
+    def tick(self) -> None:
+        with self.core_lock:
+            outs = self.core.expire(time.time_ns())
+        self._publish(outs)
+
+    def _publish(self, outs: list[Output]) -> None:
+        for out in outs:
+            if out.state is not None:
+                self.pub_state.put(out.state)
+            if out.prediction is not None:
+                self.pub_prediction.put(out.prediction)
+
+    def details(self) -> Any:
+        core = getattr(self, "core", None)
+        if core is None:
+            return None
+        with self.core_lock:
+            return core.details()
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Entry point (``python -m services.locator``)."""
+    return LocatorService.main(argv)
+
+
+if __name__ == "__main__":
+    sys.exit(main())
