@@ -5,7 +5,7 @@ whose local velocity is u (background flow plus acoustic streaming). With V = π
 
     (ρ_p + C_m ρ_f) V dv/dt = (ρ_p − ρ_f) V g + F_ac + F_D
 
-- gravity and buoyancy: (ρ_p − ρ_f) V g with g = −9.80665 m/s² ẑ (z points up, from the
+- gravity and buoyancy: (ρ_p − ρ_f) V g with g = −9.80665 m/s² ẑ (``Particle.net_weight_n``) (z points up, from the
   array into the water, ARCHITECTURE §2);
 - added mass C_m = 0.5 (a sphere in an unbounded fluid); the fluid's own acceleration
   (Du/Dt) is neglected, which is exact for the uniform background flow and a small error in
@@ -39,9 +39,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from common.acoustics.gorkov import Particle
 from common.rig import MediumConfig, TankConfig
 
-GRAVITY_M_S2 = 9.80665
 ADDED_MASS_COEFFICIENT = 0.5
 
 # (position m (3,), velocity m/s (3,)) -> (external force N (3,), fluid velocity m/s (3,)).
@@ -51,56 +51,43 @@ Environment = Callable[[np.ndarray, np.ndarray], tuple[np.ndarray, np.ndarray]]
 
 @dataclass(frozen=True)
 class Body:
-    """The sphere's mechanical properties and the fluid's, as the equation of motion needs."""
+    """The sphere (``common.acoustics.Particle``: material and diameter) in the rig's fluid,
+    with what the equation of motion needs: masses, net weight, drag."""
 
-    density_kg_m3: float
-    diameter_m: float
-    fluid_density_kg_m3: float
-    viscosity_pa_s: float
-
-    def __post_init__(self) -> None:
-        for name in ("density_kg_m3", "diameter_m", "fluid_density_kg_m3", "viscosity_pa_s"):
-            value = getattr(self, name)
-            if not (isinstance(value, int | float) and math.isfinite(value) and value > 0):
-                raise ValueError(f"Body: field '{name}' = {value!r}: must be a positive number")
-
-    @classmethod
-    def in_medium(cls, density_kg_m3: float, diameter_m: float, medium: MediumConfig) -> Body:
-        """A sphere of the given density and diameter in the rig's medium."""
-        return cls(density_kg_m3, diameter_m, medium.density_kg_m3, medium.viscosity_pa_s)
+    particle: Particle
+    medium: MediumConfig
 
     @property
     def radius_m(self) -> float:
-        return 0.5 * self.diameter_m
+        return self.particle.radius_m
 
     @property
-    def volume_m3(self) -> float:
-        """V = π d³ / 6."""
-        return math.pi * self.diameter_m**3 / 6.0
+    def diameter_m(self) -> float:
+        return self.particle.diameter_m
 
     @property
     def effective_mass_kg(self) -> float:
         """(ρ_p + C_m ρ_f) V: the particle's mass plus the added mass of the fluid."""
-        return (self.density_kg_m3 + ADDED_MASS_COEFFICIENT * self.fluid_density_kg_m3) * (
-            self.volume_m3
+        rho_p = self.particle.material.density_kg_m3
+        return (rho_p + ADDED_MASS_COEFFICIENT * self.medium.density_kg_m3) * (
+            self.particle.volume_m3
         )
 
     @property
     def net_weight_n(self) -> np.ndarray:
         """Gravity plus buoyancy, (ρ_p − ρ_f) V g, along −z (N, shape (3,))."""
-        w = (self.density_kg_m3 - self.fluid_density_kg_m3) * self.volume_m3 * GRAVITY_M_S2
-        return np.array([0.0, 0.0, -w])
+        return np.array([0.0, 0.0, -self.particle.net_weight_n(self.medium)])
 
     def reynolds(self, relative_speed_m_s: float) -> float:
         """Re = ρ_f |v − u| d / μ."""
-        return self.fluid_density_kg_m3 * relative_speed_m_s * self.diameter_m / (
-            self.viscosity_pa_s
-        )
+        m = self.medium
+        return m.density_kg_m3 * relative_speed_m_s * self.diameter_m / m.viscosity_pa_s
 
     def drag_coefficient_n_s_m(self, relative_speed_m_s: float) -> float:
         """β such that F_D = −β (v − u): 3 π μ d (1 + 0.15 Re^0.687) (Schiller-Naumann)."""
         re = self.reynolds(relative_speed_m_s)
-        return 3.0 * math.pi * self.viscosity_pa_s * self.diameter_m * (1.0 + 0.15 * re**0.687)
+        mu = self.medium.viscosity_pa_s
+        return 3.0 * math.pi * mu * self.diameter_m * (1.0 + 0.15 * re**0.687)
 
 
 @dataclass

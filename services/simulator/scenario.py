@@ -5,43 +5,53 @@ A scenario is one TOML file (documented in ``docs/scenario.md``; examples under
 bad values are refused with an error naming the file, the dotted key and the value, and
 nothing half-loaded is returned. Values are SI; the unit is part of each key's name.
 
-Loading reuses ``common.rig``'s table builder (unknown keys, types, tuple lengths) and adds
-this file's value ranges and the checks that need the rig (release region inside the tank).
+Loading is ``common.rig``'s (``load_config``/``build_config``: unknown keys, types, tuple
+lengths, and each table's ``RULES`` of value ranges); this module adds the checks that involve
+several keys or the rig (release region inside the tank).
 """
 
 from __future__ import annotations
 
-import math
-import tomllib
-from dataclasses import dataclass, field, fields, is_dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, ClassVar
 
-from common.rig import ConfigError, RigConfig, _build, apply_overrides
+from common.rig import ConfigError, RigConfig, build_config, load_config
 
 SCENARIO_DIR = Path(__file__).resolve().parents[2] / "deploy" / "scenarios"
 DEFAULT_SCENARIO_FILE = SCENARIO_DIR / "example.toml"
 
 MATERIALS = ("PS", "PDMS", "custom")
 _CUSTOM_ONLY = ("density_kg_m3", "c_l_m_s", "c_t_m_s")
+_V = (-1.0, 1.0)  # m/s
 
 
 @dataclass(frozen=True)
 class ParticleSpec:
     """The particle: a literature material (``PS``, ``PDMS``) or ``custom`` with its own
-    density and longitudinal / transverse sound speeds (c_t_m_s = 0 for a fluid-like one)."""
+    density and longitudinal / transverse sound speeds (c_t_m_s = 0 for a fluid-like one).
+    The three custom values are 0 (unset) for PS and PDMS and required for custom."""
 
+    RULES: ClassVar[dict[str, Any]] = {
+        "material": MATERIALS,
+        "diameter_m": (1e-6, 5e-3),
+        "density_kg_m3": (0.0, 30_000.0),
+        "c_l_m_s": (0.0, 20_000.0),
+        "c_t_m_s": (0.0, 20_000.0),
+    }
     material: str = "PS"
     diameter_m: float = 400e-6
-    density_kg_m3: float = 1050.0
-    c_l_m_s: float = 2350.0
-    c_t_m_s: float = 1120.0
+    density_kg_m3: float = 0.0
+    c_l_m_s: float = 0.0
+    c_t_m_s: float = 0.0
 
 
 @dataclass(frozen=True)
 class ReleaseSpec:
     """Where and how fast the particle enters: each value is drawn uniformly from its
     [low, high] range with the scenario's seed (low = high pins it)."""
+
+    RULES: ClassVar[dict[str, Any]] = {"vx_m_s": _V, "vy_m_s": _V, "vz_m_s": _V}
 
     x_m: tuple[float, float] = (0.023, 0.027)
     y_m: tuple[float, float] = (0.023, 0.027)
@@ -55,12 +65,16 @@ class ReleaseSpec:
 class FlowSpec:
     """Uniform background flow of the water (m/s, {C_T})."""
 
+    RULES: ClassVar[dict[str, Any]] = {"velocity_m_s": (-0.1, 0.1)}
+
     velocity_m_s: tuple[float, float, float] = (0.0, 0.0, 0.0)
 
 
 @dataclass(frozen=True)
 class ArraySpec:
     """The simulated array: element amplitude = rig.array.source_pa_m × amplitude_scale."""
+
+    RULES: ClassVar[dict[str, Any]] = {"amplitude_scale": (0.0, 100.0)}
 
     amplitude_scale: float = 1.0
 
@@ -69,6 +83,13 @@ class ArraySpec:
 class StreamingSpec:
     """Eckart acoustic streaming along +z in the focal column (``streaming.py``); off by
     default. absorption_np_m_hz2 is α / f² of water (α = 0.13 Np/m at 2.3 MHz)."""
+
+    RULES: ClassVar[dict[str, Any]] = {
+        "absorption_np_m_hz2": (0.0, 1e-9),
+        "beam_radius_m": (1e-5, 0.02),
+        "outer_radius_m": (1e-4, 1.0),
+        "scale": (0.0, 1e4),
+    }
 
     enabled: bool = False
     absorption_np_m_hz2: float = 25.0e-15
@@ -80,6 +101,14 @@ class StreamingSpec:
 @dataclass(frozen=True)
 class ImagingSpec:
     """What the true cameras add to a perfect image (passed to the renderer)."""
+
+    RULES: ClassVar[dict[str, Any]] = {
+        "noise_std_dn": (0.0, 100.0),
+        "illumination_gradient": (0.0, 1.0),
+        "blur_px": (0.0, 50.0),
+        "distractors": (0, 100),
+        "frame_drop_rate": (0.0, 1.0),
+    }
 
     noise_std_dn: float = 2.0
     illumination_gradient: float = 0.15
@@ -94,6 +123,14 @@ class HydrophoneSpec:
     rotation by the small angles rotation_rad (x, y, z; applied z·y·x); the tip averages the
     pressure over tip_diameter_m and reads with relative noise noise_rel."""
 
+    RULES: ClassVar[dict[str, Any]] = {
+        "rotation_rad": (-0.2, 0.2),
+        "offset_m": (-0.01, 0.01),
+        "tip_diameter_m": (0.0, 2e-3),
+        "noise_rel": (0.0, 0.5),
+        "park_stage_m": (-0.2, 0.2),
+    }
+
     rotation_rad: tuple[float, float, float] = (0.004, -0.006, 0.012)
     offset_m: tuple[float, float, float] = (0.0004, -0.0003, 0.0006)
     tip_diameter_m: float = 200e-6
@@ -105,12 +142,16 @@ class HydrophoneSpec:
 class PhysicsSpec:
     """Fixed integration step (s): 1 kHz or finer."""
 
-    dt_s: float = 0.5e-3
+    RULES: ClassVar[dict[str, Any]] = {"dt_s": (1e-5, 1e-3)}
+
+    dt_s: float = 1.0e-3
 
 
 @dataclass(frozen=True)
 class Scenario:
     """One simulated experiment. ``seed`` makes every random draw of the episode repeatable."""
+
+    RULES: ClassVar[dict[str, Any]] = {"seed": (0, 2**63 - 1)}
 
     description: str = ""
     seed: int = 1
@@ -122,59 +163,6 @@ class Scenario:
     imaging: ImagingSpec = field(default_factory=ImagingSpec)
     hydrophone: HydrophoneSpec = field(default_factory=HydrophoneSpec)
     physics: PhysicsSpec = field(default_factory=PhysicsSpec)
-
-
-# (low, high) for numbers, allowed values for strings; tuples are checked item by item.
-_RANGES: dict[str, Any] = {
-    "seed": (0, 2**63 - 1),
-    "particle.material": MATERIALS,
-    "particle.diameter_m": (1e-6, 5e-3),
-    "particle.density_kg_m3": (1.0, 30_000.0),
-    "particle.c_l_m_s": (1.0, 20_000.0),
-    "particle.c_t_m_s": (0.0, 20_000.0),
-    "release.vx_m_s": (-1.0, 1.0),
-    "release.vy_m_s": (-1.0, 1.0),
-    "release.vz_m_s": (-1.0, 1.0),
-    "flow.velocity_m_s": (-0.1, 0.1),
-    "array.amplitude_scale": (0.0, 100.0),
-    "streaming.absorption_np_m_hz2": (0.0, 1e-9),
-    "streaming.beam_radius_m": (1e-5, 0.02),
-    "streaming.outer_radius_m": (1e-4, 1.0),
-    "streaming.scale": (0.0, 1e4),
-    "imaging.noise_std_dn": (0.0, 100.0),
-    "imaging.illumination_gradient": (0.0, 1.0),
-    "imaging.blur_px": (0.0, 50.0),
-    "imaging.distractors": (0, 100),
-    "imaging.frame_drop_rate": (0.0, 1.0),
-    "hydrophone.rotation_rad": (-0.2, 0.2),
-    "hydrophone.offset_m": (-0.01, 0.01),
-    "hydrophone.tip_diameter_m": (0.0, 2e-3),
-    "hydrophone.noise_rel": (0.0, 0.5),
-    "physics.dt_s": (1e-5, 1e-3),
-}
-
-
-def _check_ranges(obj: Any, where: str, prefix: str = "") -> None:
-    """Check every field of the (nested) dataclass ``obj`` against _RANGES."""
-    for f in fields(obj):
-        value = getattr(obj, f.name)
-        dotted = f"{prefix}{f.name}"
-        if is_dataclass(value):
-            _check_ranges(value, where, dotted + ".")
-            continue
-        rule = _RANGES.get(dotted)
-        if rule is None:
-            continue
-        items = list(enumerate(value)) if isinstance(value, tuple) else [(None, value)]
-        for i, item in items:
-            key = dotted if i is None else f"{dotted}[{i}]"
-            if isinstance(rule[0], str):
-                if item not in rule:
-                    raise ConfigError(
-                        f"{where}: field '{key}' = {item!r}: must be one of {', '.join(rule)}"
-                    )
-            elif not rule[0] <= item <= rule[1]:
-                raise ConfigError(f"{where}: field '{key}' = {item!r}: must lie in {list(rule)}")
 
 
 def _check_with_rig(sc: Scenario, rig: RigConfig, where: str) -> None:
@@ -202,29 +190,30 @@ def _check_with_rig(sc: Scenario, rig: RigConfig, where: str) -> None:
             f"streaming.beam_radius_m = {s.beam_radius_m!r}"
         )
     p = sc.particle
-    if p.material == "custom" and p.c_t_m_s > 0 and p.c_l_m_s**2 <= 4.0 / 3.0 * p.c_t_m_s**2:
-        raise ConfigError(
-            f"{where}: field 'particle.c_t_m_s' = {p.c_t_m_s!r}: needs c_l² > 4/3 c_t² "
-            f"(c_l_m_s = {p.c_l_m_s!r}) for a positive bulk modulus"
-        )
-    if not math.isfinite(sc.physics.dt_s):  # pragma: no cover - refused by the builder
-        raise ConfigError(f"{where}: field 'physics.dt_s' = {sc.physics.dt_s!r}: not finite")
-
-
-def scenario_from_dict(
-    data: dict[str, Any], rig: RigConfig, where: str = "<dict>"
-) -> Scenario:
-    """Validate a raw table (as TOML gives it) into a :class:`Scenario` for ``rig``."""
-    particle = data.get("particle", {})
-    if isinstance(particle, dict) and particle.get("material", "PS") != "custom":
+    if p.material != "custom":
         for key in _CUSTOM_ONLY:
-            if key in particle:
+            if getattr(p, key) != 0.0:
                 raise ConfigError(
-                    f"{where}: field 'particle.{key}' = {particle[key]!r}: only applies to "
-                    f"material = \"custom\" (material is {particle.get('material', 'PS')!r})"
+                    f"{where}: field 'particle.{key}' = {getattr(p, key)!r}: only applies to "
+                    f'material = "custom" (material is {p.material!r})'
                 )
-    sc: Scenario = _build(Scenario, data, where, "")
-    _check_ranges(sc, where)
+    else:
+        for key in ("density_kg_m3", "c_l_m_s"):
+            if getattr(p, key) <= 0.0:
+                raise ConfigError(
+                    f"{where}: field 'particle.{key}' = {getattr(p, key)!r}: material = "
+                    '"custom" needs it > 0'
+                )
+        if p.c_t_m_s > 0 and p.c_l_m_s**2 <= 4.0 / 3.0 * p.c_t_m_s**2:
+            raise ConfigError(
+                f"{where}: field 'particle.c_t_m_s' = {p.c_t_m_s!r}: needs c_l² > 4/3 c_t² "
+                f"(c_l_m_s = {p.c_l_m_s!r}) for a positive bulk modulus"
+            )
+
+
+def scenario_from_dict(data: dict[str, Any], rig: RigConfig, where: str = "<dict>") -> Scenario:
+    """Validate a raw table (as TOML gives it) into a :class:`Scenario` for ``rig``."""
+    sc: Scenario = build_config(Scenario, data, where)
     _check_with_rig(sc, rig, where)
     return sc
 
@@ -238,14 +227,7 @@ def load_scenario(
     :class:`~common.rig.ConfigError` naming the file, the key and the bad value.
     """
     p = Path(path) if path is not None else DEFAULT_SCENARIO_FILE
-    try:
-        raw = tomllib.loads(p.read_text(encoding="utf-8"))
-    except FileNotFoundError as exc:
-        raise ConfigError(f"{p}: scenario file not found") from exc
-    except tomllib.TOMLDecodeError as exc:
-        raise ConfigError(f"{p}: not valid TOML: {exc}") from exc
-    where = str(p)
-    if overrides:
-        raw = apply_overrides(raw, overrides)
-        where += " (with overrides " + ", ".join(overrides) + ")"
-    return scenario_from_dict(raw, rig, where)
+    sc: Scenario = load_config(Scenario, p, overrides)
+    where = str(p) + (" (with overrides " + ", ".join(overrides) + ")" if overrides else "")
+    _check_with_rig(sc, rig, where)
+    return sc

@@ -1,0 +1,123 @@
+"""The needle hydrophone on its stage, for the eye-to-hand calibration (paper Section II.B).
+
+The stage moves the needle tip in its own coordinates s (m). The stage is mounted with a small
+misalignment to {C_T}: the tip sits at r = R s + t, with R the rotation by the scenario's small
+angles (about x, then y, then z: R = Rz Ry Rx) and t its offset. The calibration tool does not
+know R and t: it finds the pressure maximum by moving the stage and reads the tip's image
+coordinates from the cameras, as in the paper.
+
+The needle points down: its axis in stage coordinates is −z (tip at the bottom), so the shaft
+runs from the tip along R ẑ. The tip's sensitive face is a disc of diameter ``tip_diameter_m``
+normal to the axis (200 µm in the paper). A reading is the magnitude of the face-averaged
+complex pressure (a piezo membrane integrates the complex pressure before the amplifier),
+averaged with the 7-point degree-5 disc rule (centre weight 1/4, six points at radius
+√(2/3)·a with weight 1/8 each), times (1 + noise_rel · N(0, 1)).
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import numpy as np
+
+from common.rig import TankConfig
+
+# points (M, 3) m -> complex pressure (M,) Pa
+PressureField = Callable[[np.ndarray], np.ndarray]
+
+
+def rotation_xyz(angles_rad: tuple[float, float, float] | np.ndarray) -> np.ndarray:
+    """R = Rz(γ) Ry(β) Rx(α) for angles (α, β, γ) in radians."""
+    a, b, g = (float(v) for v in angles_rad)
+    rx = np.array([[1, 0, 0], [0, math.cos(a), -math.sin(a)], [0, math.sin(a), math.cos(a)]])
+    ry = np.array([[math.cos(b), 0, math.sin(b)], [0, 1, 0], [-math.sin(b), 0, math.cos(b)]])
+    rz = np.array([[math.cos(g), -math.sin(g), 0], [math.sin(g), math.cos(g), 0], [0, 0, 1]])
+    return rz @ ry @ rx
+
+
+def _disc_rule(radius_m: float) -> tuple[np.ndarray, np.ndarray]:
+    """Offsets (7, 2) in the disc's plane and weights (7,) of the degree-5 disc rule."""
+    r = math.sqrt(2.0 / 3.0) * radius_m
+    angles = np.arange(6) * (math.pi / 3.0)
+    ring = np.stack([r * np.cos(angles), r * np.sin(angles)], axis=1)
+    offsets = np.vstack([np.zeros((1, 2)), ring])
+    weights = np.array([0.25] + [0.125] * 6)
+    return offsets, weights
+
+
+@dataclass
+class Hydrophone:
+    """The stage (misalignment R, t), the tip's face, and the present stage position."""
+
+    rotation: np.ndarray  # (3, 3) stage → {C_T}
+    offset_m: np.ndarray  # (3,)
+    tip_diameter_m: float
+    noise_rel: float
+    tank: TankConfig
+    stage_m: np.ndarray  # present stage coordinates of the tip
+
+    @classmethod
+    def build(
+        cls,
+        rotation_rad: tuple[float, float, float],
+        offset_m: tuple[float, float, float],
+        tip_diameter_m: float,
+        noise_rel: float,
+        tank: TankConfig,
+        park_stage_m: tuple[float, float, float],
+    ) -> Hydrophone:
+        """A stage parked at ``park_stage_m`` (refused when that puts the tip out of water)."""
+        h = cls(
+            rotation_xyz(rotation_rad),
+            np.asarray(offset_m, dtype=float),
+            float(tip_diameter_m),
+            float(noise_rel),
+            tank,
+            np.zeros(3),
+        )
+        h.move_to(np.asarray(park_stage_m, dtype=float))
+        return h
+
+    def stage_to_tank(self, stage_m: np.ndarray) -> np.ndarray:
+        """{C_T} position (m) of the tip at stage coordinates ``stage_m``: R s + t."""
+        return self.rotation @ np.asarray(stage_m, dtype=float) + self.offset_m
+
+    @property
+    def tip_m(self) -> np.ndarray:
+        """The tip's present position in {C_T} (m)."""
+        return self.stage_to_tank(self.stage_m)
+
+    @property
+    def shaft_direction(self) -> np.ndarray:
+        """Unit vector from the tip up along the needle, in {C_T} (R ẑ)."""
+        return self.rotation[:, 2].copy()
+
+    def move_to(self, stage_m: np.ndarray) -> None:
+        """Move the stage; the tip must stay inside the tank's water."""
+        s = np.asarray(stage_m, dtype=float)
+        if s.shape != (3,) or not np.all(np.isfinite(s)):
+            raise ValueError(f"hydrophone: field 'stage_m' = {stage_m!r}: expected 3 finite numbers")
+        tip = self.stage_to_tank(s)
+        lo, hi = np.asarray(self.tank.min_m), np.asarray(self.tank.max_m)
+        if np.any(tip < lo) or np.any(tip > hi):
+            raise ValueError(
+                f"hydrophone: field 'stage_m' = {s.tolist()!r}: puts the tip at "
+                f"{tip.tolist()!r} m, outside the tank {list(lo)}..{list(hi)}"
+            )
+        self.stage_m = s
+
+    def face_points_m(self) -> tuple[np.ndarray, np.ndarray]:
+        """The quadrature points (7, 3) on the tip's face in {C_T} and their weights (7,)."""
+        offsets, weights = _disc_rule(0.5 * self.tip_diameter_m)
+        e1, e2 = self.rotation[:, 0], self.rotation[:, 1]
+        pts = self.tip_m[None, :] + offsets[:, :1] * e1[None, :] + offsets[:, 1:] * e2[None, :]
+        return pts, weights
+
+    def read_pa(self, field: PressureField, rng: np.random.Generator) -> float:
+        """The hydrophone's pressure-amplitude reading (Pa) at the present tip position."""
+        pts, weights = self.face_points_m()
+        p = complex(np.sum(weights * field(pts)))
+        noise = 1.0 + self.noise_rel * float(rng.standard_normal())
+        return abs(p) * max(noise, 0.0)

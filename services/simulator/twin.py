@@ -1,0 +1,200 @@
+"""One simulated world: the tank, one particle under the applied field, and the hydrophone.
+
+The :class:`Twin` holds no clock of its own: it advances by whole fixed physics steps
+(``scenario.physics.dt_s``) when asked, so a test can run 30 simulated seconds in a fraction
+of that, and the service can keep it in step with the wall clock.
+
+Determinism: every random draw comes from generators seeded by the scenario's ``seed`` (or a
+seed given to :meth:`Twin.reset`), one independent stream per purpose (release, hydrophone,
+imaging), so the same seed and the same sequence of holograms at the same step numbers give
+the same trajectory, bit for bit.
+
+Episodes: :meth:`reset` starts a new episode with no particle in the tank; :meth:`drop`
+releases one (drawn from the scenario's release ranges, or at a given state).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from common.acoustics.geometry import ArrayGeometry
+from common.acoustics.gorkov import MATERIALS, Material, Particle
+from common.rig import RigConfig
+from services.simulator.dynamics import Body, ParticleState, step
+from services.simulator.field import AppliedField
+from services.simulator.hydrophone import Hydrophone
+from services.simulator.scenario import Scenario
+from services.simulator.streaming import EckartStreaming
+
+_STREAMS = ("release", "hydrophone", "imaging")
+
+
+def particle_of(scenario: Scenario) -> Particle:
+    """The scenario's particle as ``common.acoustics`` describes it."""
+    spec = scenario.particle
+    if spec.material == "custom":
+        if spec.c_t_m_s > 0:
+            material = Material.elastic("custom", spec.density_kg_m3, spec.c_l_m_s, spec.c_t_m_s)
+        else:
+            material = Material.fluid("custom", spec.density_kg_m3, spec.c_l_m_s)
+    else:
+        material = MATERIALS[spec.material]
+    return Particle(material, spec.diameter_m)
+
+
+@dataclass(frozen=True)
+class Truth:
+    """What the simulator knows and no loop service may read (SI, {C_T})."""
+
+    sim_time_s: float
+    episode: int
+    present: bool
+    position_m: np.ndarray
+    velocity_m_s: np.ndarray
+    on_bottom: bool
+    at_surface: bool
+    pressure_pa: float  # |p| at the particle's centre (0 without particle or field)
+    force_n: np.ndarray  # radiation force at the particle
+    array_trap_id: int
+    array_enabled: bool
+
+
+class Twin:
+    """The simulated world for one rig and scenario (module docstring)."""
+
+    def __init__(self, rig: RigConfig, scenario: Scenario) -> None:
+        self.rig = rig
+        self.scenario = scenario
+        self.geom = ArrayGeometry.from_rig(rig)
+        self.particle = particle_of(scenario)
+        self.body = Body(self.particle, rig.medium)
+        self.field = AppliedField(self.geom, rig.medium, scenario.array.amplitude_scale)
+        s = scenario.streaming
+        self.streaming = (
+            EckartStreaming.from_parameters(
+                rig, s.absorption_np_m_hz2, s.beam_radius_m, s.outer_radius_m, s.scale
+            )
+            if s.enabled
+            else None
+        )
+        self.flow_m_s = np.asarray(scenario.flow.velocity_m_s, dtype=float)
+        h = scenario.hydrophone
+        self.hydrophone = Hydrophone.build(
+            h.rotation_rad, h.offset_m, h.tip_diameter_m, h.noise_rel, rig.tank, h.park_stage_m
+        )
+        self.dt_s = scenario.physics.dt_s
+        self.episode = 0
+        self.steps = 0
+        self.state: ParticleState | None = None
+        self._last_force = np.zeros(3)
+        self._last_p = 0.0
+        self.rng: dict[str, np.random.Generator] = {}
+        self._seed(scenario.seed)
+
+    # -- episodes ----------------------------------------------------------------------------
+    def _seed(self, seed: int) -> None:
+        self.seed = int(seed)
+        children = np.random.SeedSequence(self.seed).spawn(len(_STREAMS))
+        self.rng = {
+            name: np.random.default_rng(c) for name, c in zip(_STREAMS, children, strict=True)
+        }
+
+    def reset(self, seed: int | None = None) -> None:
+        """New episode: no particle, simulated time 0, generators re-seeded (with ``seed`` if
+        given, else the scenario's). The applied hologram and the stage are kept."""
+        if seed is not None and (isinstance(seed, bool) or not 0 <= int(seed) < 2**63):
+            raise ValueError(f"reset: field 'seed' = {seed!r}: must be an integer in [0, 2^63)")
+        self._seed(self.scenario.seed if seed is None else int(seed))
+        self.episode += 1
+        self.steps = 0
+        self.state = None
+
+    def drop(
+        self, position_m: np.ndarray | None = None, velocity_m_s: np.ndarray | None = None
+    ) -> ParticleState:
+        """Release the particle: at the given state, or drawn from the scenario's ranges.
+        Replaces a particle already in the tank."""
+        r = self.scenario.release
+        rng = self.rng["release"]
+        if position_m is None:
+            position_m = np.array([rng.uniform(*r.x_m), rng.uniform(*r.y_m), rng.uniform(*r.z_m)])
+        if velocity_m_s is None:
+            velocity_m_s = np.array(
+                [rng.uniform(*r.vx_m_s), rng.uniform(*r.vy_m_s), rng.uniform(*r.vz_m_s)]
+            )
+        pos = self._check_vector("position_m", position_m)
+        vel = self._check_vector("velocity_m_s", velocity_m_s)
+        lo = np.asarray(self.rig.tank.min_m) + self.particle.radius_m
+        hi = np.asarray(self.rig.tank.max_m) - self.particle.radius_m
+        if np.any(pos < lo) or np.any(pos > hi):
+            raise ValueError(
+                f"drop: field 'position_m' = {pos.tolist()!r}: outside the tank "
+                f"{lo.tolist()}..{hi.tolist()} (less the particle's radius)"
+            )
+        if np.any(np.abs(vel) > 1.0):
+            raise ValueError(f"drop: field 'velocity_m_s' = {vel.tolist()!r}: |v| must be ≤ 1 m/s")
+        self.state = ParticleState(pos, vel)
+        return self.state.copy()
+
+    @staticmethod
+    def _check_vector(name: str, value: np.ndarray) -> np.ndarray:
+        v = np.asarray(value, dtype=float)
+        if v.shape != (3,) or not np.all(np.isfinite(v)):
+            raise ValueError(f"drop: field '{name}' = {value!r}: expected 3 finite numbers (SI)")
+        return v
+
+    # -- the array -------------------------------------------------------------------------
+    def apply_levels(self, levels: np.ndarray, bits: int, enabled: bool, trap_id: int) -> None:
+        """The FPGA boards committed a hologram (an ``ArrayState``)."""
+        self.field.set_levels(levels, bits, enabled, trap_id)
+
+    def apply_phases(self, phases: np.ndarray, enabled: bool = True, trap_id: int = 0) -> None:
+        """Apply unquantised phases (rad, element order) directly (tests, tools)."""
+        self.field.set_phases(phases, enabled, trap_id)
+
+    # -- physics ---------------------------------------------------------------------------
+    def _environment(self, x: np.ndarray, v: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        force, p_abs = self.field.force_n(x, self.particle)
+        self._last_force, self._last_p = force, p_abs
+        u = self.flow_m_s
+        if self.streaming is not None and p_abs > 0.0:
+            u = u + self.streaming.velocity_m_s(p_abs)
+        return force, u
+
+    def step(self, n: int = 1) -> None:
+        """Advance ``n`` physics steps of ``dt_s`` (time runs with or without a particle)."""
+        for _ in range(n):
+            if self.state is not None:
+                self.state = step(self.state, self.body, self.rig.tank, self.dt_s, self._environment)
+            self.steps += 1
+
+    @property
+    def sim_time_s(self) -> float:
+        """Simulated time since the episode began (s)."""
+        return self.steps * self.dt_s
+
+    def truth(self) -> Truth:
+        """The present ground truth."""
+        s = self.state
+        return Truth(
+            sim_time_s=self.sim_time_s,
+            episode=self.episode,
+            present=s is not None,
+            position_m=np.zeros(3) if s is None else s.position_m.copy(),
+            velocity_m_s=np.zeros(3) if s is None else s.velocity_m_s.copy(),
+            on_bottom=bool(s is not None and s.on_bottom),
+            at_surface=bool(s is not None and s.at_surface),
+            pressure_pa=self._last_p if s is not None else 0.0,
+            force_n=self._last_force.copy() if s is not None else np.zeros(3),
+            array_trap_id=self.field.trap_id,
+            array_enabled=self.field.enabled,
+        )
+
+    # -- hydrophone ------------------------------------------------------------------------
+    def hydrophone_read(self, stage_m: np.ndarray | None = None) -> float:
+        """Move the stage (if ``stage_m`` is given) and read the pressure amplitude (Pa)."""
+        if stage_m is not None:
+            self.hydrophone.move_to(np.asarray(stage_m, dtype=float))
+        return self.hydrophone.read_pa(self.field.pressure_pa, self.rng["hydrophone"])

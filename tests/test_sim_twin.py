@@ -1,0 +1,175 @@
+"""The simulated world: the field cache against the shared propagator, a trapped particle,
+the array off, determinism, streaming and the hydrophone."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from common.acoustics.field import pressure, pressure_derivatives
+from common.acoustics.gorkov import gorkov_force
+from common.acoustics.traps import synthesize
+from common.rig import load_rig
+from services.simulator.hydrophone import rotation_xyz
+from services.simulator.scenario import SCENARIO_DIR, load_scenario
+from services.simulator.twin import Twin
+
+RIG = load_rig()
+FOCUS = np.array([0.025, 0.025, 0.040])
+
+
+def twin(name: str, *overrides: str) -> Twin:
+    return Twin(RIG, load_scenario(SCENARIO_DIR / f"{name}.toml", RIG, list(overrides)))
+
+
+def test_local_expansion_matches_shared_propagator() -> None:
+    """p, ∇p, ∇∇p from the cached expansion within 2 % of pressure_derivatives, anywhere in
+    the re-anchoring ball, and the force within 2 % of gorkov_force."""
+    tw = twin("pdms700")
+    tw.apply_phases(synthesize("focus", tw.geom, FOCUS))
+    rng = np.random.default_rng(0)
+    anchor = FOCUS + np.array([0.0002, -0.0001, -0.001])
+    tw.field.sample(anchor)
+    for _ in range(5):
+        d = rng.normal(size=3)
+        x = anchor + d / np.linalg.norm(d) * 0.95 * tw.field.reanchor_m
+        s = tw.field.sample(x)
+        p, g, h = pressure_derivatives(tw.geom, tw.field.phases, x[None], tw.field.amplitude_pa_m)
+        assert abs(s.p - p[0]) < 0.02 * abs(p[0])
+        assert np.linalg.norm(s.grad - g[0]) < 0.02 * np.linalg.norm(g[0])
+        assert np.linalg.norm(s.hess - h[0]) < 0.02 * np.linalg.norm(h[0])
+        f, _ = tw.field.force_n(x, tw.particle)
+        ref = gorkov_force(tw.geom, tw.field.phases, x[None], tw.particle, RIG.medium,
+                           tw.field.amplitude_pa_m)[0]
+        assert np.linalg.norm(f - ref) < 0.02 * np.linalg.norm(ref)
+    assert tw.field.anchors == 1  # all inside one anchor's ball
+
+
+def test_pdms_released_above_focus_settles_and_stays_30s() -> None:
+    """PDMS 700 µm (f1 < 0: drawn to the pressure maximum) released 5 mm above a single focus
+    (common.acoustics' focus trap, Eq. 3) settles where the radiation force carries its weight,
+    a little below the focus, and is still there 30 s later."""
+    tw = twin("pdms700", "streaming.enabled=false")
+    tw.apply_phases(synthesize("focus", tw.geom, FOCUS))
+    tw.drop(FOCUS + np.array([0.0002, -0.0001, 0.005]), np.array([0.0, 0.0, -0.002]))
+    tw.step(int(2.0 / tw.dt_s))
+    settled = tw.truth().position_m
+    path = []
+    for _ in range(30):
+        tw.step(int(1.0 / tw.dt_s))
+        path.append(tw.truth().position_m)
+    path_a = np.array(path)
+    # held near the focus for all of the 30 s (the paper's "stable trapping time > 60 s")
+    assert np.max(np.linalg.norm(path_a - settled, axis=1)) < 20e-6
+    assert np.hypot(*(settled - FOCUS)[:2]) < 50e-6
+    assert -2e-3 < settled[2] - FOCUS[2] < 0.0
+    # at the equilibrium the radiation force carries the net weight (force balance)
+    t = tw.truth()
+    assert t.force_n[2] == pytest.approx(tw.particle.net_weight_n(RIG.medium), rel=1e-3)
+    assert np.linalg.norm(t.velocity_m_s) < 1e-6
+    assert not t.on_bottom
+
+
+def test_array_off_particle_falls_to_bottom() -> None:
+    tw = twin("pdms700", "streaming.enabled=false")
+    tw.apply_phases(synthesize("focus", tw.geom, FOCUS), enabled=False)
+    tw.drop(FOCUS + np.array([0.0, 0.0, 0.005]), np.zeros(3))
+    tw.step(int(12.0 / tw.dt_s))  # 45 mm at ~6 mm/s takes ~7.5 s
+    t = tw.truth()
+    assert t.on_bottom
+    assert t.position_m[2] == pytest.approx(RIG.tank.min_m[2] + tw.particle.radius_m)
+    assert t.pressure_pa == 0.0
+
+
+def test_same_seed_same_trajectory_other_seed_other() -> None:
+    def run(seed: int) -> np.ndarray:
+        tw = twin("pdms500", f"seed={seed}")
+        tw.apply_phases(synthesize("focus", tw.geom, FOCUS))
+        tw.drop()
+        out = []
+        for _ in range(20):
+            tw.step(50)
+            out.append(tw.truth().position_m)
+        out.append([tw.hydrophone_read(np.array([0.025, 0.025, 0.04]))] * 3)
+        return np.array(out)
+
+    a, b, c = run(3), run(3), run(4)
+    np.testing.assert_array_equal(a, b)
+    assert not np.array_equal(a, c)
+
+
+def test_reset_clears_the_particle_and_restarts_the_draws() -> None:
+    tw = twin("ps400")
+    first = tw.drop().position_m
+    tw.step(10)
+    tw.reset()
+    assert not tw.truth().present and tw.sim_time_s == 0.0 and tw.episode == 1
+    np.testing.assert_array_equal(tw.drop().position_m, first)
+    tw.reset(seed=77)
+    assert not np.array_equal(tw.drop().position_m, first)
+    with pytest.raises(ValueError, match="'position_m'"):
+        tw.drop(np.array([0.025, 0.025, 0.5]))
+    with pytest.raises(ValueError, match="'seed'"):
+        tw.reset(seed=-3)
+
+
+def test_streaming_lifts_the_equilibrium_by_the_drag_it_adds() -> None:
+    """With Eckart streaming u_s = G |p|² ẑ (G written out here), the held particle sits where
+    F_ac,z − W + β(|v−u|) u_s = 0 (drag of the upward flow on a particle at rest), i.e. higher
+    than without streaming."""
+    sc_scale = 200.0
+    tw = twin("pdms700", "streaming.enabled=true", f"streaming.scale={sc_scale}")
+    tw.apply_phases(synthesize("focus", tw.geom, FOCUS))
+    tw.drop(FOCUS + np.array([0.0, 0.0, 0.003]), np.zeros(3))
+    tw.step(int(6.0 / tw.dt_s))
+    t = tw.truth()
+    m = RIG.medium
+    alpha = 25e-15 * RIG.array.frequency_hz**2
+    gain = (
+        sc_scale * alpha / (m.density_kg_m3 * m.sound_speed_m_s**2)
+        * (0.5e-3) ** 2 / (4 * m.viscosity_pa_s) * (1 + 2 * math.log(0.025 / 0.5e-3))
+    )
+    u = gain * t.pressure_pa**2
+    re = m.density_kg_m3 * u * 700e-6 / m.viscosity_pa_s
+    drag = 3 * math.pi * m.viscosity_pa_s * 700e-6 * (1 + 0.15 * re**0.687) * u
+    weight = tw.particle.net_weight_n(m)
+    assert t.force_n[2] - weight + drag == pytest.approx(0.0, abs=1e-3 * weight)
+    assert u > 1e-4
+    # compare with the equilibrium without streaming
+    ref = twin("pdms700", "streaming.enabled=false")
+    ref.apply_phases(synthesize("focus", ref.geom, FOCUS))
+    ref.drop(FOCUS + np.array([0.0, 0.0, 0.003]), np.zeros(3))
+    ref.step(int(6.0 / ref.dt_s))
+    assert t.position_m[2] > ref.truth().position_m[2] + 1e-4
+
+
+def test_hydrophone_stage_misalignment_and_reading() -> None:
+    tw = twin("example", "hydrophone.noise_rel=0.0")
+    tw.apply_phases(synthesize("focus", tw.geom, FOCUS))
+    h = tw.hydrophone
+    r = rotation_xyz((0.004, -0.006, 0.012))
+    s = np.array([0.02, 0.03, 0.04])
+    np.testing.assert_allclose(h.stage_to_tank(s), r @ s + np.array([0.0004, -0.0003, 0.0006]))
+    np.testing.assert_allclose(r @ r.T, np.eye(3), atol=1e-12)
+    # the stage point whose tip is at the focus reads the focal pressure (averaged over the tip)
+    stage_at_focus = r.T @ (FOCUS - np.array([0.0004, -0.0003, 0.0006]))
+    reading = tw.hydrophone_read(stage_at_focus)
+    peak = abs(pressure(tw.geom, tw.field.phases, FOCUS[None], tw.field.amplitude_pa_m)[0])
+    assert 0.9 * peak < reading <= peak * 1.0001
+    # 1 mm to the side reads much less
+    assert tw.hydrophone_read(stage_at_focus + np.array([0.001, 0, 0])) < 0.5 * reading
+    # a point tip reads exactly the propagator
+    tw.hydrophone.tip_diameter_m = 0.0
+    assert tw.hydrophone_read(stage_at_focus) == pytest.approx(peak, rel=1e-9)
+    with pytest.raises(ValueError, match="'stage_m'"):
+        tw.hydrophone_read(np.array([0.025, 0.025, 0.2]))
+
+
+def test_hydrophone_noise_is_relative() -> None:
+    tw = twin("example", "hydrophone.noise_rel=0.05")
+    tw.apply_phases(synthesize("focus", tw.geom, FOCUS))
+    stage = tw.hydrophone.rotation.T @ (FOCUS - tw.hydrophone.offset_m)
+    readings = np.array([tw.hydrophone_read(stage) for _ in range(400)])
+    assert np.std(readings) / np.mean(readings) == pytest.approx(0.05, rel=0.2)
