@@ -8,8 +8,8 @@ import numpy as np
 import pytest
 from scipy.optimize import brentq
 
-from common.rig import load_rig
 from common.acoustics.gorkov import PDMS, PS, Material, Particle
+from common.rig import load_rig
 from services.simulator.dynamics import Body, ParticleState, step
 
 RIG = load_rig()

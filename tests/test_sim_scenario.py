@@ -89,5 +89,5 @@ def test_custom_material_and_overrides() -> None:
     assert particle.material.compressibility_1_pa == pytest.approx(1.0 / (1200.0 * 1800.0**2))
     sc = load_scenario(SCENARIO_DIR / "ps400.toml", RIG, ["seed=9", "streaming.enabled=true"])
     assert sc.seed == 9 and sc.streaming.enabled
-    with pytest.raises(ConfigError, match="'physics.dt_s' = 1.0"):
+    with pytest.raises(ConfigError, match=r"'physics\.dt_s' = 1\.0"):
         load_scenario(SCENARIO_DIR / "ps400.toml", RIG, ["physics.dt_s=1.0"])

@@ -5,8 +5,8 @@ whose local velocity is u (background flow plus acoustic streaming). With V = π
 
     (ρ_p + C_m ρ_f) V dv/dt = (ρ_p − ρ_f) V g + F_ac + F_D
 
-- gravity and buoyancy: (ρ_p − ρ_f) V g with g = −9.80665 m/s² ẑ (``Particle.net_weight_n``) (z points up, from the
-  array into the water, ARCHITECTURE §2);
+- gravity and buoyancy: (ρ_p − ρ_f) V g with g = −9.80665 m/s² ẑ (``Particle.net_weight_n``;
+  z points up, from the array into the water, ARCHITECTURE §2);
 - added mass C_m = 0.5 (a sphere in an unbounded fluid); the fluid's own acceleration
   (Du/Dt) is neglected, which is exact for the uniform background flow and a small error in
   the streaming column, whose velocity changes over millimetres;

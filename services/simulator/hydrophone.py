@@ -98,7 +98,9 @@ class Hydrophone:
         """Move the stage; the tip must stay inside the tank's water."""
         s = np.asarray(stage_m, dtype=float)
         if s.shape != (3,) or not np.all(np.isfinite(s)):
-            raise ValueError(f"hydrophone: field 'stage_m' = {stage_m!r}: expected 3 finite numbers")
+            raise ValueError(
+                f"hydrophone: field 'stage_m' = {stage_m!r}: expected 3 finite numbers (m)"
+            )
         tip = self.stage_to_tank(s)
         lo, hi = np.asarray(self.tank.min_m), np.asarray(self.tank.max_m)
         if np.any(tip < lo) or np.any(tip > hi):

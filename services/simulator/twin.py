@@ -167,7 +167,9 @@ class Twin:
         """Advance ``n`` physics steps of ``dt_s`` (time runs with or without a particle)."""
         for _ in range(n):
             if self.state is not None:
-                self.state = step(self.state, self.body, self.rig.tank, self.dt_s, self._environment)
+                self.state = step(
+                    self.state, self.body, self.rig.tank, self.dt_s, self._environment
+                )
             self.steps += 1
 
     @property
