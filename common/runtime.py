@@ -37,7 +37,7 @@ import zenoh
 from common import messages as m
 from common.keys import SINGLETON, Keys
 from common.rig import ConfigError, RigConfig, load_config, load_rig
-from common.zsession import PEER_CONFIG, ZenohConfigError, open_session
+from common.zsession import PEER_CONFIG, ShmPool, ZenohConfigError, open_session
 
 VERSION = "0.1.0"
 
@@ -83,16 +83,25 @@ class LatestSlot:
 
 
 class Publisher:
-    """A declared Zenoh publisher that encodes catalogue messages and counts what it sends."""
+    """A declared Zenoh publisher that encodes catalogue messages and counts what it sends.
 
-    def __init__(self, service: Service, key: str, **kwargs: Any) -> None:
+    With ``shm_bytes`` > 0, payloads of at least ``SHM_MIN_BYTES`` travel through a Zenoh
+    shared-memory pool of that size (camera frames between processes on one host)."""
+
+    SHM_MIN_BYTES = 64 * 1024
+
+    def __init__(self, service: Service, key: str, shm_bytes: int = 0, **kwargs: Any) -> None:
         self.key = key
         self._service = service
         self._pub = service.session.declare_publisher(key, **kwargs)
+        self._shm = ShmPool(shm_bytes) if shm_bytes > 0 else None
 
     def put(self, msg: Any) -> None:
         payload, encoding = m.encode(msg)
-        self._pub.put(payload, encoding=encoding)
+        if self._shm is not None and len(payload) >= self.SHM_MIN_BYTES:
+            self._pub.put(self._shm.wrap(payload), encoding=encoding)
+        else:
+            self._pub.put(payload, encoding=encoding)
         self._service.count("out")
 
     @property
@@ -197,7 +206,8 @@ class Service:
 
     # -- Zenoh plumbing -----------------------------------------------------------------
     def publisher(self, service: str, topic: str, instance: str | None = None, **kw: Any):
-        """Declare a publisher on ``acoustrap/<rig>/<service>/[<instance>/]<topic>``."""
+        """Declare a publisher on ``acoustrap/<rig>/<service>/[<instance>/]<topic>``
+        (keyword arguments go to :class:`Publisher`, e.g. ``shm_bytes``, ``congestion_control``)."""
         pub = Publisher(self, self.keys.topic(service, topic, instance), **kw)
         self._entities.append(pub)
         return pub

@@ -92,3 +92,30 @@ def open_session(
 def loopback_endpoint(port: int) -> str:
     """``tcp/127.0.0.1:<port>``: the only kind of endpoint the loopback configs use."""
     return f"tcp/127.0.0.1:{int(port)}"
+
+
+class ShmPool:
+    """Zenoh shared-memory buffers for large payloads between processes on one host.
+
+    ``wrap(payload)`` copies the payload into a buffer of the pool and returns something
+    ``put`` accepts; receivers on the same host then map it instead of receiving a copy over
+    TCP (peers on other hosts still get the bytes). When the pool is exhausted (receivers
+    still hold every buffer) the payload is sent as ordinary bytes rather than blocking.
+    """
+
+    def __init__(self, size_bytes: int) -> None:
+        import zenoh.shm as zshm
+
+        self._zshm = zshm
+        self._provider = zshm.ShmProvider.default_backend(int(size_bytes))
+        self._policy = zshm.GarbageCollect(zshm.JustAlloc())
+        self.fallbacks = 0
+
+    def wrap(self, payload: bytes) -> object:
+        try:
+            buf = self._provider.alloc(len(payload), self._policy)
+        except Exception:
+            self.fallbacks += 1
+            return payload
+        buf[0 : len(payload)] = payload
+        return buf
