@@ -1,0 +1,162 @@
+"""The FPGA emulator's core: every board of the tiling on one simulated wire, with faults.
+
+Time is passed in (seconds on any monotonic clock), so the same core runs in the emulator
+process against the wall clock and in-process against a virtual clock
+(:class:`common.can.simbus.SimulatedLink`). A frame from the gateway is delivered when the
+wire would have delivered it (:class:`~common.can.busclock.BusClock`); each board's ACK is
+put on the same wire when the board answers and handed back when that wire delivers it.
+"""
+
+from __future__ import annotations
+
+import heapq
+import itertools
+import zlib
+from dataclasses import dataclass
+
+import numpy as np
+
+from common.can import protocol as p
+from common.can.board import Board
+from common.can.busclock import BusClock
+from common.can.faults import FaultConfig, FaultInjector
+from common.can.frame import Frame
+from common.can.wiretime import BusTiming
+
+
+def levels_checksum(levels: np.ndarray) -> int:
+    """CRC-32 of a whole array's levels as little-endian uint16, row-major (ArrayState's
+    ``checksum``; lets a listener match an applied state to the hologram it came from)."""
+    return zlib.crc32(np.ascontiguousarray(levels, dtype="<u2").tobytes()) & 0xFFFFFFFF
+
+
+@dataclass(frozen=True)
+class ArrayEvent:
+    """The drive state changed (a COMMIT or an OUTPUT was delivered) at ``t_s``."""
+
+    t_s: float
+    kind: str  # "commit" or "output"
+    seq: int
+    levels: np.ndarray
+    bits: int
+    enabled: bool
+    consistent: bool  # every live board shows the same sequence number and output state
+    boards_switched: int
+
+
+@dataclass(frozen=True)
+class Transmit:
+    """A frame the boards put on the bus, delivered at ``t_s``: send it to the gateway."""
+
+    t_s: float
+    frame: Frame
+
+
+@dataclass
+class EmulatorCounters:
+    """Frames the emulated boards received, could not parse, ACKs sent, commits done."""
+
+    rx: int = 0
+    malformed: int = 0
+    acks: int = 0
+    commits: int = 0
+
+
+class EmulatorCore:
+    """All boards of ``tiling`` behind one simulated wire."""
+
+    def __init__(
+        self,
+        tiling: p.Tiling,
+        timing: BusTiming,
+        fmt: p.FrameFormat,
+        faults: FaultConfig | None = None,
+    ) -> None:
+        self.tiling = tiling
+        self.fmt = fmt
+        self.clock = BusClock(timing)
+        self.faults = FaultInjector(faults or FaultConfig(), tiling.n_boards)
+        self.boards = [Board(tiling, i) for i in range(tiling.n_boards)]
+        self.live = [b for b in self.boards if b.index not in self.faults.dead]
+        self.counters = EmulatorCounters()
+        self._events: list[tuple[float, int, str, Frame]] = []
+        self._order = itertools.count()
+
+    # -- input ----------------------------------------------------------------------------
+    def receive(self, frame: Frame, t_s: float) -> None:
+        """The gateway put ``frame`` on the bus at ``t_s``."""
+        self.counters.rx += 1
+        delivered = self.clock.deliver(t_s, frame)
+        seen = self.faults.on_wire(frame)
+        if seen is not None:
+            self._push(delivered, "rx", seen)
+
+    def _push(self, t_s: float, kind: str, frame: Frame) -> None:
+        heapq.heappush(self._events, (t_s, next(self._order), kind, frame))
+
+    def next_time(self) -> float | None:
+        """When the next internal event is due (None: idle)."""
+        return self._events[0][0] if self._events else None
+
+    # -- time passes ------------------------------------------------------------------------
+    def advance(self, t_s: float) -> list[Transmit | ArrayEvent]:
+        """Run every event due at or before ``t_s``; return ACKs to send and state changes."""
+        out: list[Transmit | ArrayEvent] = []
+        while self._events and self._events[0][0] <= t_s:
+            t, _, kind, frame = heapq.heappop(self._events)
+            if kind == "rx":
+                self._deliver(t, frame, out)
+            elif kind == "ack":
+                delivered = self.clock.deliver(t, frame)
+                seen = self.faults.on_wire(frame)
+                if seen is not None:
+                    self._push(delivered, "tx", seen)
+            else:  # "tx"
+                self.counters.acks += 1
+                out.append(Transmit(t, frame))
+        return out
+
+    def _deliver(self, t: float, frame: Frame, out: list[Transmit | ArrayEvent]) -> None:
+        try:
+            rec = p.decode_frame(frame)
+        except p.ProtocolError:
+            self.counters.malformed += 1
+            return
+        before = [(b.front_seq, b.committed_once, b.enabled) for b in self.live]
+        for board in self.live:
+            ack = board.handle(rec)
+            if ack is not None:
+                ready = t + self.faults.reply_delay_s(board.index)
+                self._push(ready, "ack", p.ack_frame(self.fmt, ack))
+        if isinstance(rec, p.Commit | p.Output):
+            after = [(b.front_seq, b.committed_once, b.enabled) for b in self.live]
+            switched = sum(1 for x, y in zip(before, after) if x != y)
+            if isinstance(rec, p.Commit) and switched:
+                self.counters.commits += 1
+            if switched or isinstance(rec, p.Output):
+                kind = "commit" if isinstance(rec, p.Commit) else "output"
+                out.append(self.state_event(t, kind, switched))
+
+    # -- state --------------------------------------------------------------------------------
+    def levels(self) -> np.ndarray:
+        """The committed levels of the whole array (ny, nx); a dead board's tile is zero."""
+        out = np.zeros((self.tiling.ny, self.tiling.nx), np.uint16)
+        for b in self.live:
+            t = b.tile
+            out[t.y0 : t.y1, t.x0 : t.x1] = b.front_levels()
+        return out
+
+    def state_event(self, t: float, kind: str, switched: int) -> ArrayEvent:
+        seqs = {(b.front_seq, b.committed_once, b.front_bits) for b in self.live}
+        enabled = {b.enabled for b in self.live}
+        first = self.live[0] if self.live else None
+        return ArrayEvent(
+            t_s=t,
+            kind=kind,
+            seq=first.front_seq if first else 0,
+            levels=self.levels(),
+            bits=first.front_bits if first else 8,
+            enabled=bool(enabled) and all(enabled),
+            consistent=len(seqs) <= 1 and len(enabled) <= 1,
+            boards_switched=switched,
+        )

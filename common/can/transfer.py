@@ -1,0 +1,308 @@
+"""What the gateway does to get one hologram committed on every board (docs/can-protocol.md).
+
+:class:`Sender` drives a :class:`Link` (a python-can bus in the gateway, a simulated wire in
+tests): BEGIN, every board's chunks, CHECK; it waits for one ACK per board and compares each
+board's CRC-32 with the one it computed; a board that misses chunks or holds different bytes
+gets its chunks again, a board that missed BEGIN gets the whole hologram again, up to
+``max_retries`` rounds. Only when every board reports exactly the expected back buffer does it
+send COMMIT, so a partial or corrupted hologram is never committed; it then waits for every
+board to confirm the swap (repeating COMMIT, which boards treat idempotently, when a
+confirmation is missing).
+
+A hologram superseded while it is being sent is, by default, finished and committed (the next
+one follows at once): aborting would starve the array when holograms come faster than the bus
+carries them. With ``abort_superseded`` the sender stops sending chunks instead; it then
+never sends CHECK or COMMIT for it, the boards keep driving the previous hologram, and the next
+BEGIN discards the partial back buffers.
+
+Timeouts follow the wire-time model: an ACK is due by the worst-case wire time of everything
+the sender has queued plus the ACK frames themselves, plus ``ack_margin_s``.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import ClassVar, Protocol
+
+import numpy as np
+
+from common.can import protocol as p
+from common.can.frame import Frame
+from common.can.wiretime import BusTiming, frame_time_bounds_s
+
+
+class LinkError(RuntimeError):
+    """The bus refused to send (after the link's own bounded retries)."""
+
+
+class Link(Protocol):
+    """A CAN bus as the sender sees it."""
+
+    def send(self, frame: Frame) -> None:
+        """Queue a frame for transmission; raise :class:`LinkError` on failure."""
+
+    def recv(self, timeout_s: float) -> Frame | None:
+        """The next received frame, or None after ``timeout_s``."""
+
+    def now_ns(self) -> int:
+        """Monotonic time, ns (the clock timeouts and stamps use)."""
+
+
+@dataclass(frozen=True)
+class SenderConfig:
+    """Retry and timeout policy of the gateway's sender."""
+
+    max_retries: int = 3  # extra rounds after the first, for buffers and for the commit each
+    ack_margin_s: float = 0.02  # ACK deadline beyond the worst-case wire time, s
+    abort_superseded: bool = False
+
+    RULES: ClassVar[dict[str, tuple[float, float]]] = {
+        "max_retries": (0, 100),
+        "ack_margin_s": (0.0, 10.0),
+    }
+
+
+@dataclass
+class TransferResult:
+    """Outcome of one hologram (or output switch); times are the link's monotonic ns."""
+
+    ok: bool
+    seq: int
+    enabled: bool
+    t_start_ns: int = 0
+    t_commit_ns: int = 0
+    buffer_acks_ns: dict[int, int] = field(default_factory=dict)
+    commit_acks_ns: dict[int, int] = field(default_factory=dict)
+    frames: int = 0
+    payload_bytes: int = 0
+    retries: int = 0
+    superseded: bool = False
+    error: str = ""
+
+
+class _FailedError(Exception):
+    pass
+
+
+class _SupersededError(Exception):
+    pass
+
+
+class Sender:
+    """Sends holograms over ``link`` to the boards of ``tiling``."""
+
+    def __init__(
+        self,
+        link: Link,
+        tiling: p.Tiling,
+        fmt: p.FrameFormat,
+        timing: BusTiming,
+        config: SenderConfig | None = None,
+    ) -> None:
+        self.link = link
+        self.tiling = tiling
+        self.fmt = fmt
+        self.timing = timing
+        self.config = config or SenderConfig()
+        self.seq = 0
+        self.frames_sent = 0
+        self.bad_frames = 0  # received frames that failed their CRC-8 or did not parse
+        self.stray_frames = 0  # well-formed frames that answered nothing we asked
+        self._free_ns = 0  # worst-case end of what is queued on the wire
+        self._layouts: dict[int, p.Layout] = {}
+        self._ack_hi_ns = int(
+            1e9 * frame_time_bounds_s(self.fmt.frame(p.ACK_BASE, bytes(p.ACK_LEN)), timing)[1]
+        )
+
+    def layout(self, bits: int) -> p.Layout:
+        if bits not in self._layouts:
+            self._layouts[bits] = p.Layout(self.tiling, bits, self.fmt.fd)
+        return self._layouts[bits]
+
+    # -- wire ---------------------------------------------------------------------------------
+    def _send(self, frame: Frame) -> None:
+        now = self.link.now_ns()
+        self.link.send(frame)
+        self.frames_sent += 1
+        hi = int(1e9 * frame_time_bounds_s(frame, self.timing)[1])
+        self._free_ns = max(now, self._free_ns) + hi
+
+    def _deadline(self) -> int:
+        """When every board's reply to the last frame sent is due at the latest."""
+        n = self.tiling.n_boards
+        base = max(self.link.now_ns(), self._free_ns)
+        return base + n * self._ack_hi_ns + int(1e9 * self.config.ack_margin_s)
+
+    def _await(
+        self, kinds: tuple[p.AckKind, ...], boards: set[int]
+    ) -> dict[int, tuple[p.Ack, int]]:
+        """Collect one ACK of ``kinds`` per board in ``boards`` until the deadline."""
+        deadline = self._deadline()
+        got: dict[int, tuple[p.Ack, int]] = {}
+        while len(got) < len(boards):
+            remaining = deadline - self.link.now_ns()
+            if remaining <= 0:
+                break
+            frame = self.link.recv(remaining / 1e9)
+            if frame is None:
+                continue
+            try:
+                rec = p.decode_frame(frame)
+            except p.ProtocolError:
+                self.bad_frames += 1
+                continue
+            if not isinstance(rec, p.Ack) or rec.kind not in kinds or rec.board not in boards:
+                self.stray_frames += 1
+                continue
+            got[rec.board] = (rec, self.link.now_ns())
+        return got
+
+    # -- one hologram ---------------------------------------------------------------------------
+    def apply(
+        self,
+        levels: np.ndarray,
+        bits: int,
+        enable: bool = True,
+        superseded: Callable[[], bool] | None = None,
+    ) -> TransferResult:
+        """Send ``levels`` (ny, nx) at ``bits`` and commit it with outputs ``enable``d."""
+        layout = self.layout(bits)
+        self.seq = (self.seq + 1) % 256
+        seq = self.seq
+        frames, crcs = p.hologram_frames(layout, self.fmt, seq, levels)
+        begin, check = frames[0], frames[-1]
+        chunks = [
+            frames[1 + layout.first_chunk(b) : 1 + layout.first_chunk(b) + layout.n_chunks(b)]
+            for b in range(self.tiling.n_boards)
+        ]
+        res = TransferResult(ok=False, seq=seq, enabled=enable, payload_bytes=layout.payload_bytes)
+        first_frames = self.frames_sent
+        res.t_start_ns = self.link.now_ns()
+        try:
+            self._buffers(res, begin, chunks, check, crcs, superseded)
+            self._commit(res, seq, enable, crcs)
+            res.ok = True
+        except _SupersededError:
+            res.superseded = True
+            res.error = f"hologram seq {seq} superseded mid-transfer: not committed"
+        except _FailedError as exc:
+            res.error = str(exc)
+        except LinkError as exc:
+            res.error = f"hologram seq {seq}: bus error: {exc}"
+        res.frames = self.frames_sent - first_frames
+        return res
+
+    def _buffers(
+        self,
+        res: TransferResult,
+        begin: Frame,
+        chunks: list[list[Frame]],
+        check: Frame,
+        crcs: list[int],
+        superseded: Callable[[], bool] | None,
+    ) -> None:
+        all_boards = set(range(self.tiling.n_boards))
+        todo, need_begin, first = set(all_boards), True, True
+        while True:
+            if need_begin:
+                self._send(begin)
+                todo = set(all_boards)
+            for b in sorted(todo):
+                for frame in chunks[b]:
+                    if first and self.config.abort_superseded and superseded and superseded():
+                        raise _SupersededError
+                    self._send(frame)
+            first = False
+            self._send(check)
+            acks = self._await((p.AckKind.BUFFER, p.AckKind.REFUSED), todo)
+            problems: dict[int, str] = {}
+            need_begin = False
+            for b in sorted(todo):
+                if b not in acks:
+                    problems[b] = "no ACK"
+                    continue
+                ack, t = acks[b]
+                if ack.kind == p.AckKind.REFUSED:
+                    raise _FailedError(
+                        f"board {b} refused hologram seq {res.seq}: it is not configured for "
+                        f"{self.tiling.boards_x}×{self.tiling.boards_y} boards"
+                    )
+                if ack.seq != res.seq:
+                    problems[b] = f"holds seq {ack.seq} (missed BEGIN)"
+                    need_begin = True
+                elif not ack.complete:
+                    problems[b] = f"{ack.missing} chunks missing"
+                elif ack.crc != crcs[b]:
+                    problems[b] = f"CRC-32 {ack.crc:#010x} ≠ {crcs[b]:#010x}"
+                else:
+                    res.buffer_acks_ns[b] = t
+            if not problems:
+                return
+            if res.retries >= self.config.max_retries:
+                raise _FailedError(
+                    f"hologram seq {res.seq} not committed: after {res.retries} retries "
+                    + "; ".join(f"board {b}: {why}" for b, why in problems.items())
+                )
+            res.retries += 1
+            todo = set(problems)
+
+    def _commit(self, res: TransferResult, seq: int, enable: bool, crcs: list[int]) -> None:
+        todo = set(range(self.tiling.n_boards))
+        while True:
+            self._send(p.commit_frame(self.fmt, seq, enable))
+            acks = self._await((p.AckKind.COMMITTED,), todo)
+            problems: dict[int, str] = {}
+            for b in sorted(todo):
+                if b not in acks:
+                    problems[b] = "no ACK"
+                    continue
+                ack, t = acks[b]
+                if ack.error or ack.seq != seq or not ack.complete:
+                    problems[b] = f"refused the commit (front seq {ack.seq})"
+                elif ack.crc != crcs[b] or ack.enabled != enable:
+                    problems[b] = "front buffer or output state differs"
+                else:
+                    res.commit_acks_ns[b] = t
+            todo = set(problems)
+            if not todo:
+                res.t_commit_ns = max(res.commit_acks_ns.values())
+                return
+            if res.retries >= self.config.max_retries:
+                raise _FailedError(
+                    f"hologram seq {seq}: COMMIT not confirmed after {res.retries} retries "
+                    "(boards that confirmed drive it; see docs/can-protocol.md): "
+                    + "; ".join(f"board {b}: {why}" for b, why in problems.items())
+                )
+            res.retries += 1
+
+    # -- outputs only ---------------------------------------------------------------------------
+    def set_output(self, enable: bool) -> TransferResult:
+        """Switch every board's outputs on or off (buffers unchanged), confirmed per board."""
+        res = TransferResult(ok=False, seq=self.seq, enabled=enable)
+        first_frames = self.frames_sent
+        res.t_start_ns = self.link.now_ns()
+        todo = set(range(self.tiling.n_boards))
+        try:
+            while True:
+                self._send(p.output_frame(self.fmt, enable))
+                acks = self._await((p.AckKind.OUTPUT,), todo)
+                for b, (ack, t) in acks.items():
+                    if ack.enabled == enable:
+                        res.commit_acks_ns[b] = t
+                        todo.discard(b)
+                if not todo:
+                    res.ok = True
+                    res.t_commit_ns = max(res.commit_acks_ns.values())
+                    break
+                if res.retries >= self.config.max_retries:
+                    res.error = (
+                        f"output {'on' if enable else 'off'} not confirmed after {res.retries} "
+                        f"retries by boards {sorted(todo)}"
+                    )
+                    break
+                res.retries += 1
+        except LinkError as exc:
+            res.error = f"output switch: bus error: {exc}"
+        res.frames = self.frames_sent - first_frames
+        return res
