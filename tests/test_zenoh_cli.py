@@ -22,8 +22,9 @@ ZENOH_CLI = shutil.which("zenoh", path=str(Path(sys.executable).parent))
 
 
 def _cli(rig: RigProcesses, *args: str) -> list[str]:
-    return [ZENOH_CLI, "--connect", rig.endpoint, "--cfg", "scouting/multicast/enabled:false",
-            "--cfg", 'listen/endpoints:["tcp/127.0.0.1:0"]', *args]
+    # exactly the README's command line (client mode: the CLI listens on nothing)
+    return [ZENOH_CLI, "--mode", "client", "--connect", rig.endpoint,
+            "--cfg", "scouting/multicast/enabled:false", *args]
 
 
 @pytest.mark.skipif(ZENOH_CLI is None, reason="zenoh-cli is a test dependency; not installed")
