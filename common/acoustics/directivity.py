@@ -8,9 +8,10 @@ The directivity is written as a function of the two in-plane direction cosines
 - circular piston of diameter a:
   ``D = 2 J1(u)/u`` with ``u = β sinθ = β sqrt(nx² + ny²)``, ``β = k a / 2``.
 
-Both are the exact formulas (no truncated series); the short Taylor series below are used
-only within |u| < 1e-3 where the closed forms lose digits to cancellation, and there they
-agree with the closed forms to double precision.
+Both are the exact formulas (no truncated series). Only where the closed forms lose digits
+to cancellation (|u| < 0.5 for the sinc, |u| < 1e-3 for the Bessel form) their Taylor series
+are used, carried far enough to be exact in double precision there. sin and cos come from
+:mod:`common.acoustics.fastmath` (absolute error ≤ 2e-7).
 
 :func:`directivity_and_derivatives` returns D and its first and second partial derivatives
 with respect to (nx, ny); the field module chains them through n(r) to get the analytic
@@ -19,31 +20,55 @@ gradient and Hessian of the pressure.
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 from scipy import special
 
-_SMALL = 1e-3
+from common.acoustics.fastmath import sin_cos
+
+_SMALL = 1e-3  # |u| below which the Bessel closed forms are replaced by their series
+_SERIES_SINC = 0.5  # |u| below which sin(u)/u and its derivatives use their Taylor series
+
+# Taylor coefficients of sin(u)/u = Σ (−1)^j u^{2j} / (2j + 1)!, j = 0..7: truncation error
+# < 0.5^16/17! ≈ 4e-20 for |u| < 0.5, i.e. exact in double precision there.
+_SINC_COEF = np.array([(-1.0) ** j / math.factorial(2 * j + 1) for j in range(8)])
 
 
-def _sinc(u: np.ndarray) -> np.ndarray:
-    """sin(u)/u (numpy's sinc is sin(πx)/(πx))."""
-    return np.sinc(u / np.pi)
+def _sinc_series(u: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """sin(u)/u and its first two derivatives from the Taylor series (|u| < 0.5)."""
+    u2 = u * u
+    s = np.zeros_like(u)
+    d1 = np.zeros_like(u)
+    d2 = np.zeros_like(u)
+    for j in range(len(_SINC_COEF) - 1, -1, -1):
+        c = _SINC_COEF[j]
+        s = s * u2 + c
+        if j >= 1:
+            d1 = d1 * u2 + 2 * j * c
+            d2 = d2 * u2 + 2 * j * (2 * j - 1) * c
+    return s, d1 * u, d2
 
 
-def _dsinc(u: np.ndarray) -> np.ndarray:
-    """d/du [sin(u)/u] = (u cos u − sin u)/u²; series −u/3 + u³/30 near 0."""
-    small = np.abs(u) < _SMALL
-    us = np.where(small, 1.0, u)
-    exact = (us * np.cos(us) - np.sin(us)) / (us * us)
-    return np.where(small, -u / 3.0 + u**3 / 30.0, exact)
-
-
-def _d2sinc(u: np.ndarray) -> np.ndarray:
-    """d²/du² [sin(u)/u] = ((2 − u²) sin u − 2u cos u)/u³; series −1/3 + u²/10 near 0."""
-    small = np.abs(u) < _SMALL
-    us = np.where(small, 1.0, u)
-    exact = ((2.0 - us * us) * np.sin(us) - 2.0 * us * np.cos(us)) / us**3
-    return np.where(small, -1.0 / 3.0 + u * u / 10.0, exact)
+def _sinc_all(u: np.ndarray, order: int) -> tuple[np.ndarray, ...]:
+    """S(u) = sin(u)/u and, for order 2, S'(u) = (u cos u − sin u)/u² and
+    S''(u) = ((2 − u²) sin u − 2u cos u)/u³ (closed forms; series for |u| < 0.5)."""
+    small = np.abs(u) < _SERIES_SINC
+    any_small = bool(np.any(small))
+    us = np.where(small, 1.0, u) if any_small else u
+    sn, cs = sin_cos(us)
+    inv = 1.0 / us
+    s = sn * inv
+    if order == 0:
+        if any_small:
+            s[small] = _sinc_series(u[small])[0]
+        return (s,)
+    d1 = (cs - s) * inv
+    d2 = ((2.0 - us * us) * sn - 2.0 * us * cs) * inv * inv * inv
+    if any_small:
+        ss, s1, s2 = _sinc_series(u[small])
+        s[small], d1[small], d2[small] = ss, s1, s2
+    return s, d1, d2
 
 
 def _jinc_w(w: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -64,7 +89,7 @@ def _jinc_w(w: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
 def directivity(shape: str, beta: float, nx: np.ndarray, ny: np.ndarray) -> np.ndarray:
     """D(nx, ny) for ``shape`` in {"square", "circle"}; ``beta = k a / 2`` (dimensionless)."""
     if shape == "square":
-        return _sinc(beta * nx) * _sinc(beta * ny)
+        return _sinc_all(beta * nx, 0)[0] * _sinc_all(beta * ny, 0)[0]
     if shape == "circle":
         return _jinc_w(beta * beta * (nx * nx + ny * ny))[0]
     raise ValueError(f"element_shape = {shape!r}: must be square or circle")
@@ -75,16 +100,15 @@ def directivity_and_derivatives(
 ) -> tuple[np.ndarray, ...]:
     """(D, ∂D/∂nx, ∂D/∂ny, ∂²D/∂nx², ∂²D/∂nx∂ny, ∂²D/∂ny²), each shaped like ``nx``."""
     if shape == "square":
-        u, v = beta * nx, beta * ny
-        su, sv = _sinc(u), _sinc(v)
-        du, dv = _dsinc(u), _dsinc(v)
+        su, du, ddu = _sinc_all(beta * nx, 2)
+        sv, dv, ddv = _sinc_all(beta * ny, 2)
         return (
             su * sv,
             beta * du * sv,
             beta * su * dv,
-            beta * beta * _d2sinc(u) * sv,
+            beta * beta * ddu * sv,
             beta * beta * du * dv,
-            beta * beta * su * _d2sinc(v),
+            beta * beta * su * ddv,
         )
     if shape == "circle":
         b2 = beta * beta

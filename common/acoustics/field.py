@@ -22,9 +22,12 @@ from __future__ import annotations
 import numpy as np
 
 from common.acoustics.directivity import directivity, directivity_and_derivatives
+from common.acoustics.fastmath import expi_neg
 from common.acoustics.geometry import ArrayGeometry
 
-_CHUNK_PAIRS = 1 << 15  # (points × elements) per chunk: keeps the work arrays near cache size
+_CHUNK_PAIRS = 1 << 14  # (points × elements) per chunk: keeps the work arrays near cache size
+# Sums over elements use einsum, not BLAS: a multithreaded BLAS matvec of this size is 5-100×
+# slower than a plain loop when the 2 cores are shared with other processes.
 
 
 def check_points(points: np.ndarray) -> np.ndarray:
@@ -71,7 +74,7 @@ def source_vector(
             )
         if not np.all(np.isfinite(amp)) or np.any(amp < 0):
             raise ValueError("amplitude: must be finite and non-negative (Pa·m)")
-    return amp * np.exp(1j * ph)
+    return amp * expi_neg(-ph)
 
 
 def _chunks(n_points: int, n_elements: int) -> list[slice]:
@@ -79,14 +82,25 @@ def _chunks(n_points: int, n_elements: int) -> list[slice]:
     return [slice(s, min(s + step, n_points)) for s in range(0, n_points, step)]
 
 
+def _geometry_chunk(
+    geom: ArrayGeometry, pts: np.ndarray
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """(r, 1/r, nx, ny, nz), each (m, N), from the chunk's points to every element."""
+    c = geom.centres_m
+    dx = pts[:, 0:1] - c[None, :, 0]
+    dy = pts[:, 1:2] - c[None, :, 1]
+    dz = pts[:, 2:3] - c[None, :, 2]
+    r = np.sqrt(dx * dx + dy * dy + dz * dz)
+    inv_r = 1.0 / r
+    return r, inv_r, dx * inv_r, dy * inv_r, dz * inv_r
+
+
 def _terms0(geom: ArrayGeometry, pts: np.ndarray) -> np.ndarray:
     """T[m, i] = D(n) e^{−ik r}/r for the points ``pts`` (m, 3)."""
-    d = pts[:, None, :] - geom.centres_m[None, :, :]
-    r = np.sqrt(np.einsum("mnc,mnc->mn", d, d))
-    inv_r = 1.0 / r
+    r, inv_r, nx, ny, _ = _geometry_chunk(geom, pts)
     beta = 0.5 * geom.wavenumber_rad_m * geom.element_size_m
-    dirv = directivity(geom.element_shape, beta, d[..., 0] * inv_r, d[..., 1] * inv_r)
-    return (dirv * inv_r) * np.exp(-1j * geom.wavenumber_rad_m * r)
+    dirv = directivity(geom.element_shape, beta, nx, ny)
+    return (dirv * inv_r) * expi_neg(geom.wavenumber_rad_m * r)
 
 
 def transfer_matrix(geom: ArrayGeometry, points: np.ndarray) -> np.ndarray:
@@ -109,64 +123,76 @@ def pressure(
     pts = check_points(points)
     out = np.empty(pts.shape[0], dtype=complex)
     for sl in _chunks(pts.shape[0], geom.n_elements):
-        out[sl] = _terms0(geom, pts[sl]) @ q
+        out[sl] = np.einsum("mn,n->m", _terms0(geom, pts[sl]), q)
     return out
 
 
 def _derivs_chunk(
     geom: ArrayGeometry, pts: np.ndarray, q: np.ndarray, order: int
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
-    """p, ∇p and (order 2) ∇∇p summed over elements for one chunk of points."""
+    """p, ∇p and (order 2) ∇∇p summed over elements for one chunk of points.
+
+    With G = e^{−ikr}/r, g1 = G'/G = −ik − 1/r, n = (r − c)/r, D(nx, ny) and its partial
+    derivatives Dx, Dy, Dxx, Dxy, Dyy, s = Dx nx + Dy ny, Q = Dxx nx² + 2 Dxy nx ny + Dyy ny²,
+    the chain rule through ∇n_a = (e_a − n_a n)/r and
+    ∇∇n_a = −(e_a n + n e_a + n_a I − 3 n_a n n)/r² gives, per element,
+
+        ∇(D G)/G  = (D g1 − s/r) n + (Dx e_x + Dy e_y)/r,
+        ∇∇(D G)/G = c_nn n n + c_I I + c_x (e_x n + n e_x) + c_y (e_y n + n e_y)
+                    + (Dxx e_x e_x + Dxy (e_x e_y + e_y e_x) + Dyy e_y e_y)/r²,
+        c_nn = D (g1² + 1/r² − g1/r) − 2 g1 s/r + (Q + 3 s)/r²,   c_I = D g1/r − s/r²,
+        c_x = g1 Dx/r − (Dxx nx + Dxy ny + Dx)/r²,   c_y = g1 Dy/r − (Dxy nx + Dyy ny + Dy)/r²,
+
+    so the sums over elements need only scalar and vector contractions (no 3 × 3 per pair).
+    """
     k = geom.wavenumber_rad_m
-    d = pts[:, None, :] - geom.centres_m[None, :, :]  # (m, N, 3)
-    r = np.sqrt(np.einsum("mnc,mnc->mn", d, d))
-    inv_r = 1.0 / r
-    n = d * inv_r[..., None]
+    r, inv_r, nx, ny, nz = _geometry_chunk(geom, pts)
     beta = 0.5 * k * geom.element_size_m
-    D, Dx, Dy, Dxx, Dxy, Dyy = directivity_and_derivatives(
-        geom.element_shape, beta, n[..., 0], n[..., 1]
-    )
-    w = (inv_r * np.exp(-1j * k * r)) * q[None, :]  # G q, (m, N)
-    g1 = -1j * k - inv_r  # G'/G
-    eye = np.eye(3)
-    # ∇n_a = (δ_ac − n_a n_c)/r for the in-plane components a = x, y.
-    gnx = (eye[0][None, None, :] - n[..., 0:1] * n) * inv_r[..., None]
-    gny = (eye[1][None, None, :] - n[..., 1:2] * n) * inv_r[..., None]
-    grad_dir = Dx[..., None] * gnx + Dy[..., None] * gny  # ∇D, (m, N, 3)
-    p = np.einsum("mn,mn->m", D, w)
-    # ∇(D G) = G (D g1 n + ∇D)
-    grad = np.einsum("mn,mnc->mc", w * D * g1, n) + np.einsum("mn,mnc->mc", w, grad_dir)
+    D, Dx, Dy, Dxx, Dxy, Dyy = directivity_and_derivatives(geom.element_shape, beta, nx, ny)
+    w = (inv_r * expi_neg(k * r)) * q[None, :]  # G q, (m, N)
+    g1 = -1j * k - inv_r
+    s = Dx * nx + Dy * ny
+    n3 = (nx, ny, nz)
+    p = np.einsum("mn,mn->m", w, D)
+    a = w * (D * g1 - s * inv_r)
+    wr = w * inv_r
+    grad = np.empty((pts.shape[0], 3), dtype=complex)
+    for c in range(3):
+        grad[:, c] = np.einsum("mn,mn->m", a, n3[c])
+    grad[:, 0] += np.einsum("mn,mn->m", wr, Dx)
+    grad[:, 1] += np.einsum("mn,mn->m", wr, Dy)
     if order < 2:
         return p, grad, None
-    nn = n[..., :, None] * n[..., None, :]
     inv_r2 = inv_r * inv_r
-
-    # ∇∇n_a = −(δ_ac n_d + δ_ad n_c + δ_cd n_a − 3 n_a n_c n_d)/r²
-    def hess_n(a: int) -> np.ndarray:
-        na = n[..., a][..., None, None]
-        ea = eye[a]
-        t = ea[None, None, :, None] * n[..., None, :] + n[..., :, None] * ea[None, None, None, :]
-        t = t + na * eye[None, None] - 3.0 * na * nn
-        return -t * inv_r2[..., None, None]
-
-    hess_dir = (
-        Dxx[..., None, None] * (gnx[..., :, None] * gnx[..., None, :])
-        + Dxy[..., None, None]
-        * (gnx[..., :, None] * gny[..., None, :] + gny[..., :, None] * gnx[..., None, :])
-        + Dyy[..., None, None] * (gny[..., :, None] * gny[..., None, :])
-        + Dx[..., None, None] * hess_n(0)
-        + Dy[..., None, None] * hess_n(1)
+    q_term = Dxx * nx * nx + 2.0 * Dxy * nx * ny + Dyy * ny * ny
+    c_nn = w * (
+        D * (g1 * g1 + inv_r2 - g1 * inv_r) - 2.0 * g1 * s * inv_r + (q_term + 3.0 * s) * inv_r2
     )
-    # ∇∇(D G) = G [D ((g1² + 1/r²) n n + g1 (I − n n)/r) + g1 (n ∇D + ∇D n) + ∇∇D]
-    wd = w * D
-    cross = np.einsum("mn,mnij->mij", w * g1, n[..., :, None] * grad_dir[..., None, :])
-    hess = (
-        np.einsum("mn,mnij->mij", wd * (g1 * g1 + inv_r2) - wd * g1 * inv_r, nn)
-        + np.einsum("mn,ij->mij", wd * g1 * inv_r, eye)
-        + cross
-        + np.swapaxes(cross, 1, 2)
-    )
-    hess = hess + np.einsum("mn,mnij->mij", w, hess_dir)
+    c_i = w * (D * g1 * inv_r - s * inv_r2)
+    c_x = w * (g1 * Dx * inv_r - (Dxx * nx + Dxy * ny + Dx) * inv_r2)
+    c_y = w * (g1 * Dy * inv_r - (Dxy * nx + Dyy * ny + Dy) * inv_r2)
+    wr2 = w * inv_r2
+    hess = np.zeros((pts.shape[0], 3, 3), dtype=complex)
+    for i in range(3):
+        for j in range(i, 3):
+            hess[:, i, j] = np.einsum("mn,mn->m", c_nn, n3[i] * n3[j])
+    trace_term = np.einsum("mn->m", c_i)
+    vx = [np.einsum("mn,mn->m", c_x, n3[j]) for j in range(3)]
+    vy = [np.einsum("mn,mn->m", c_y, n3[j]) for j in range(3)]
+    for i in range(3):
+        hess[:, i, i] += trace_term
+    # e_x v_xᵀ + v_x e_xᵀ and e_y v_yᵀ + v_y e_yᵀ, upper triangle only.
+    hess[:, 0, 0] += 2.0 * vx[0]
+    hess[:, 0, 1] += vx[1] + vy[0]
+    hess[:, 0, 2] += vx[2]
+    hess[:, 1, 1] += 2.0 * vy[1]
+    hess[:, 1, 2] += vy[2]
+    hess[:, 0, 0] += np.einsum("mn,mn->m", wr2, Dxx)
+    hess[:, 0, 1] += np.einsum("mn,mn->m", wr2, Dxy)
+    hess[:, 1, 1] += np.einsum("mn,mn->m", wr2, Dyy)
+    for i in range(3):
+        for j in range(i):
+            hess[:, i, j] = hess[:, j, i]
     return p, grad, hess
 
 
