@@ -6,12 +6,15 @@ angles (about x, then y, then z: R = Rz Ry Rx) and t its offset. The calibration
 know R and t: it finds the pressure maximum by moving the stage and reads the tip's image
 coordinates from the cameras, as in the paper.
 
-The needle points down: its axis in stage coordinates is −z (tip at the bottom), so the shaft
-runs from the tip along R ẑ. The tip's sensitive face is a disc of diameter ``tip_diameter_m``
-normal to the axis (200 µm in the paper). A reading is the magnitude of the face-averaged
-complex pressure (a piezo membrane integrates the complex pressure before the amplifier),
-averaged with the 7-point degree-5 disc rule (centre weight 1/4, six points at radius
-√(2/3)·a with weight 1/8 each), times (1 + noise_rel · N(0, 1)).
+The needle comes down into the water at an angle (so that both cameras see its tip, the top
+camera not end-on): the shaft runs from the tip along R a, a the unit ``axis`` in stage
+coordinates. The tip's sensitive face is a disc of diameter ``tip_diameter_m`` normal to the
+shaft (200 µm in the paper). The needle is in the tank only while ``installed``.
+
+A reading is the magnitude of the face-averaged complex pressure (a piezo membrane integrates
+the complex pressure before the amplifier), averaged with the 7-point degree-5 disc rule
+(centre weight 1/4, six points at radius √(2/3)·a with weight 1/8 each), times
+(1 + noise_rel · N(0, 1)).
 """
 
 from __future__ import annotations
@@ -53,29 +56,41 @@ class Hydrophone:
 
     rotation: np.ndarray  # (3, 3) stage → {C_T}
     offset_m: np.ndarray  # (3,)
+    axis_stage: np.ndarray  # (3,) unit vector from the tip up the shaft, stage coordinates
     tip_diameter_m: float
     noise_rel: float
     tank: TankConfig
     stage_m: np.ndarray  # present stage coordinates of the tip
+    installed: bool = False
 
     @classmethod
     def build(
         cls,
         rotation_rad: tuple[float, float, float],
         offset_m: tuple[float, float, float],
+        axis: tuple[float, float, float],
         tip_diameter_m: float,
         noise_rel: float,
         tank: TankConfig,
         park_stage_m: tuple[float, float, float],
+        installed: bool = False,
     ) -> Hydrophone:
         """A stage parked at ``park_stage_m`` (refused when that puts the tip out of water)."""
+        a = np.asarray(axis, dtype=float)
+        norm = float(np.linalg.norm(a))
+        if not (np.all(np.isfinite(a)) and norm > 0 and a[2] > 0):
+            raise ValueError(
+                f"hydrophone: field 'axis' = {axis!r}: must be a non-zero vector pointing up"
+            )
         h = cls(
             rotation_xyz(rotation_rad),
             np.asarray(offset_m, dtype=float),
+            a / norm,
             float(tip_diameter_m),
             float(noise_rel),
             tank,
             np.zeros(3),
+            bool(installed),
         )
         h.move_to(np.asarray(park_stage_m, dtype=float))
         return h
@@ -91,8 +106,8 @@ class Hydrophone:
 
     @property
     def shaft_direction(self) -> np.ndarray:
-        """Unit vector from the tip up along the needle, in {C_T} (R ẑ)."""
-        return self.rotation[:, 2].copy()
+        """Unit vector from the tip up along the needle, in {C_T} (R a)."""
+        return self.rotation @ self.axis_stage
 
     def move_to(self, stage_m: np.ndarray) -> None:
         """Move the stage; the tip must stay inside the tank's water."""
@@ -113,7 +128,11 @@ class Hydrophone:
     def face_points_m(self) -> tuple[np.ndarray, np.ndarray]:
         """The quadrature points (7, 3) on the tip's face in {C_T} and their weights (7,)."""
         offsets, weights = _disc_rule(0.5 * self.tip_diameter_m)
-        e1, e2 = self.rotation[:, 0], self.rotation[:, 1]
+        n = self.shaft_direction
+        helper = np.array([1.0, 0.0, 0.0]) if abs(n[0]) < 0.9 else np.array([0.0, 1.0, 0.0])
+        e1 = np.cross(n, helper)
+        e1 /= np.linalg.norm(e1)
+        e2 = np.cross(n, e1)
         pts = self.tip_m[None, :] + offsets[:, :1] * e1[None, :] + offsets[:, 1:] * e2[None, :]
         return pts, weights
 

@@ -100,28 +100,37 @@ class StreamingSpec:
 
 @dataclass(frozen=True)
 class ImagingSpec:
-    """What the true cameras add to a perfect image (passed to the renderer)."""
+    """What the true cameras add to a perfect image (``render.RenderSettings``): sensor noise
+    σ (grey levels; the background is ~200), illumination ramp, in-focus blur σ (px), static
+    distractors per episode (debris specks, bubbles), the probability that one camera's
+    frame is lost, and the exposure (motion blur)."""
 
     RULES: ClassVar[dict[str, Any]] = {
         "noise_std_dn": (0.0, 100.0),
-        "illumination_gradient": (0.0, 1.0),
-        "blur_px": (0.0, 50.0),
-        "distractors": (0, 100),
+        "illumination_gradient": (0.0, 0.9),
+        "blur_px": (0.3, 50.0),
+        "debris": (0, 1000),
+        "bubbles": (0, 1000),
         "frame_drop_rate": (0.0, 1.0),
+        "exposure_s": (0.0, 0.05),
     }
 
-    noise_std_dn: float = 2.0
+    noise_std_dn: float = 5.0
     illumination_gradient: float = 0.15
     blur_px: float = 0.8
-    distractors: int = 0
+    debris: int = 0
+    bubbles: int = 0
     frame_drop_rate: float = 0.0
+    exposure_s: float = 0.002
 
 
 @dataclass(frozen=True)
 class HydrophoneSpec:
     """The needle hydrophone's stage: stage coordinates s map to {C_T} as R s + offset, R the
-    rotation by the small angles rotation_rad (x, y, z; applied z·y·x); the tip averages the
-    pressure over tip_diameter_m and reads with relative noise noise_rel."""
+    rotation by the small angles rotation_rad (x, y, z; applied z·y·x); the shaft leaves the
+    tip along ``axis`` (stage coordinates, pointing up); the tip averages the pressure over
+    tip_diameter_m and reads with relative noise noise_rel. ``installed``: the needle is in
+    the tank (and in the images) from the start; a hydrophone query installs it."""
 
     RULES: ClassVar[dict[str, Any]] = {
         "rotation_rad": (-0.2, 0.2),
@@ -129,13 +138,16 @@ class HydrophoneSpec:
         "tip_diameter_m": (0.0, 2e-3),
         "noise_rel": (0.0, 0.5),
         "park_stage_m": (-0.2, 0.2),
+        "axis": (-1.0, 1.0),
     }
 
+    installed: bool = False
     rotation_rad: tuple[float, float, float] = (0.004, -0.006, 0.012)
     offset_m: tuple[float, float, float] = (0.0004, -0.0003, 0.0006)
     tip_diameter_m: float = 200e-6
     noise_rel: float = 0.01
     park_stage_m: tuple[float, float, float] = (0.025, 0.025, 0.058)
+    axis: tuple[float, float, float] = (0.35, 0.35, 0.868)
 
 
 @dataclass(frozen=True)
@@ -183,6 +195,11 @@ def _check_with_rig(sc: Scenario, rig: RigConfig, where: str) -> None:
         lo, hi = getattr(r, name)
         if lo > hi:
             raise ConfigError(f"{where}: field 'release.{name}' = {[lo, hi]!r}: low exceeds high")
+    if sc.hydrophone.axis[2] <= 0:
+        raise ConfigError(
+            f"{where}: field 'hydrophone.axis' = {list(sc.hydrophone.axis)!r}: must point up "
+            "(z > 0): the needle enters from above"
+        )
     s = sc.streaming
     if s.outer_radius_m <= s.beam_radius_m:
         raise ConfigError(
@@ -227,6 +244,8 @@ def load_scenario(
     :class:`~common.rig.ConfigError` naming the file, the key and the bad value.
     """
     p = Path(path) if path is not None else DEFAULT_SCENARIO_FILE
+    if not p.is_file():
+        raise ConfigError(f"{p}: scenario file not found")
     sc: Scenario = load_config(Scenario, p, overrides)
     where = str(p) + (" (with overrides " + ", ".join(overrides) + ")" if overrides else "")
     _check_with_rig(sc, rig, where)

@@ -82,7 +82,14 @@ class Twin:
         self.flow_m_s = np.asarray(scenario.flow.velocity_m_s, dtype=float)
         h = scenario.hydrophone
         self.hydrophone = Hydrophone.build(
-            h.rotation_rad, h.offset_m, h.tip_diameter_m, h.noise_rel, rig.tank, h.park_stage_m
+            h.rotation_rad,
+            h.offset_m,
+            h.axis,
+            h.tip_diameter_m,
+            h.noise_rel,
+            rig.tank,
+            h.park_stage_m,
+            h.installed,
         )
         self.dt_s = scenario.physics.dt_s
         self.episode = 0
@@ -199,4 +206,5 @@ class Twin:
         """Move the stage (if ``stage_m`` is given) and read the pressure amplitude (Pa)."""
         if stage_m is not None:
             self.hydrophone.move_to(np.asarray(stage_m, dtype=float))
+        self.hydrophone.installed = True
         return self.hydrophone.read_pa(self.field.pressure_pa, self.rng["hydrophone"])

@@ -1,0 +1,386 @@
+"""The simulator process: the digital twin on Zenoh (``python -m services.simulator``).
+
+Keys (all from ``common.keys``; ``<r>`` = ``acoustrap/<rig>``):
+
+- subscribes ``<r>/fpga/array`` (``ArrayState``): the hologram the FPGA boards committed is
+  applied to the field at the next physics step;
+- publishes ``<r>/simulator/H/frame`` and ``<r>/simulator/V/frame`` (``CameraFrame``, mono8,
+  through Zenoh shared memory on one host) on the common 15 FPS trigger, each frame's trace
+  holding the trigger id, the capture time and a ``capture`` stamp;
+- publishes ``<r>/simulator/truth`` (``SimTruth``) at every trigger and after reset/drop
+  (tests, benchmarks and the visualiser only: no loop service reads it);
+- queryables (parameters in the selector, SI units):
+  ``<r>/simulator/reset[?seed=N]`` new episode, no particle → ``SimTruth``;
+  ``<r>/simulator/drop[?x=&y=&z=[&vx=&vy=&vz=]]`` release the particle (from the scenario's
+  ranges without parameters) → ``SimTruth``;
+  ``<r>/simulator/truth`` → ``SimTruth``;
+  ``<r>/simulator/hydrophone[?x=&y=&z=]`` move the stage (stage coordinates, m) and read the
+  pressure amplitude → ``HydrophoneReading``; ``?remove=1`` takes the needle out of the tank.
+
+Pacing: the physics runs in fixed steps locked to the wall clock (monotonic). When it falls
+behind, it runs without sleeping; frames whose trigger is more than ``max_lag_s`` late are not
+rendered (counted as ``frames_late``) so that the physics catches up; physics is never
+skipped. Status details and ``SimTruth.real_time_factor`` say how far behind it is.
+"""
+
+from __future__ import annotations
+
+import argparse
+import collections
+import math
+import threading
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, ClassVar
+
+import numpy as np
+import zenoh
+
+from common import messages as m
+from common.keys import Topic
+from common.runtime import Service
+from services.simulator.cameras import CameraPair
+from services.simulator.scenario import load_scenario
+from services.simulator.twin import Twin
+
+REPO = Path(__file__).resolve().parents[2]
+SERVICE = "simulator"
+TOPIC_RESET = "reset"
+TOPIC_DROP = "drop"
+TOPIC_HYDROPHONE = "hydrophone"
+
+
+@dataclass(frozen=True)
+class SimulatorConfig:
+    """The simulator service's options (``--set field=value``).
+
+    scenario: scenario TOML file (relative paths from the repository root).
+    cameras: render and publish the two cameras' frames.
+    drop_on_start: release a particle as soon as the service runs.
+    shm_mb: size of each camera's Zenoh shared-memory pool, MB.
+    max_lag_s: triggers later than this behind the wall clock are not rendered.
+    batch_s: simulated time advanced per hold of the world's lock (keeps queries responsive).
+    """
+
+    RULES: ClassVar[dict[str, Any]] = {
+        "shm_mb": (0, 4096),
+        "max_lag_s": (0.0, 60.0),
+        "batch_s": (0.001, 1.0),
+    }
+    scenario: str = "deploy/scenarios/example.toml"
+    cameras: bool = True
+    drop_on_start: bool = False
+    shm_mb: int = 64
+    max_lag_s: float = 0.25
+    batch_s: float = 0.01
+
+
+class QueryError(ValueError):
+    """A query's parameters are malformed (answered with an error reply naming them)."""
+
+
+def query_params(query: zenoh.Query, allowed: tuple[str, ...]) -> dict[str, str]:
+    """The selector parameters of ``query``; unknown names are refused."""
+    out: dict[str, str] = {}
+    for key, value in query.parameters:
+        if key not in allowed:
+            raise QueryError(
+                f"parameter '{key}' = {value!r}: unknown (allowed: {', '.join(allowed) or 'none'})"
+            )
+        out[key] = value
+    return out
+
+
+def float_params(params: dict[str, str], names: tuple[str, ...]) -> np.ndarray | None:
+    """All of ``names`` as floats (array), or None when none is given; partial sets refused."""
+    given = [n for n in names if n in params]
+    if not given:
+        return None
+    if len(given) != len(names):
+        missing = [n for n in names if n not in params]
+        raise QueryError(f"parameters {', '.join(names)}: give all or none (missing {missing})")
+    out = []
+    for n in names:
+        try:
+            v = float(params[n])
+        except ValueError as exc:
+            raise QueryError(f"parameter '{n}' = {params[n]!r}: not a number") from exc
+        if not math.isfinite(v):
+            raise QueryError(f"parameter '{n}' = {params[n]!r}: must be finite")
+        out.append(v)
+    return np.array(out)
+
+
+class RunningStat:
+    """Mean and maximum of recent samples (a bounded window)."""
+
+    def __init__(self, size: int = 256) -> None:
+        self.values: collections.deque[float] = collections.deque(maxlen=size)
+
+    def add(self, v: float) -> None:
+        self.values.append(v)
+
+    def summary(self, scale: float = 1.0) -> dict[str, float]:
+        if not self.values:
+            return {"mean": 0.0, "p90": 0.0, "n": 0}
+        a = np.asarray(self.values) * scale
+        return {"mean": float(a.mean()), "p90": float(np.percentile(a, 90)), "n": len(a)}
+
+
+class SimulatorService(Service):
+    """The digital twin: tank, particle physics, both cameras, the hydrophone stage."""
+
+    NAME = SERVICE
+    CONFIG = SimulatorConfig
+
+    def add_arguments(self, parser: argparse.ArgumentParser) -> None:
+        parser.add_argument(
+            "--scenario-set", action="append", default=[], metavar="SECTION.KEY=VALUE",
+            help="override one key of the scenario file",
+        )
+
+    def __init__(self, argv: list[str] | None = None) -> None:
+        super().__init__(argv)
+        path = Path(self.cfg.scenario)
+        self.scenario_path = path if path.is_absolute() else REPO / path
+        # Loaded here so that a bad scenario exits 2 with its message before Zenoh starts.
+        self.scenario = load_scenario(self.scenario_path, self.rig, self.args.scenario_set)
+        self.twin = Twin(self.rig, self.scenario)
+
+    # -- setup -----------------------------------------------------------------------------
+    def setup(self) -> None:
+        cfg: SimulatorConfig = self.cfg
+        self.world_lock = threading.Lock()
+        self.camera_pair = (
+            CameraPair(self.rig, self.scenario.imaging, self.scenario.seed) if cfg.cameras else None
+        )
+        if self.camera_pair is not None:
+            self.camera_pair.new_episode(self.twin.rng["imaging"])
+        shm = int(cfg.shm_mb) * 1024 * 1024
+        self.frame_pubs = {
+            cam: self.publisher(SERVICE, Topic.FRAME, instance=cam, shm_bytes=shm)
+            for cam in ("H", "V")
+        } if cfg.cameras else {}
+        self.truth_pub = self.publisher(SERVICE, Topic.TRUTH)
+        self.trigger_id = 0
+        self.rtf = 0.0
+        self.lag_s = 0.0
+        self.render_s = RunningStat()
+        self.publish_s = RunningStat()
+        self.step_s = RunningStat()
+        self.hydrophone_msg = getattr(m, "HydrophoneReading", None)
+
+        self.subscribe(self.keys.topic("fpga", Topic.ARRAY), m.ArrayState, self.on_array)
+        k = self.keys
+        self.queryable(k.topic(SERVICE, TOPIC_RESET), self.on_reset)
+        self.queryable(k.topic(SERVICE, TOPIC_DROP), self.on_drop)
+        self.queryable(k.topic(SERVICE, Topic.TRUTH), self.on_truth)
+        self.queryable(k.topic(SERVICE, TOPIC_HYDROPHONE), self.on_hydrophone)
+        if cfg.drop_on_start:
+            self.twin.drop()
+        self.log.info(
+            "scenario %s: %s, dt %.3g s, cameras %s", self.scenario_path, self.twin.particle.label,
+            self.twin.dt_s, "on" if cfg.cameras else "off",
+        )
+        self._spawn(self.loop, "physics")
+
+    # -- Zenoh handlers ----------------------------------------------------------------------
+    def on_array(self, msg: m.ArrayState) -> None:
+        try:
+            with self.world_lock:
+                self.twin.apply_levels(msg.levels, msg.bits, msg.enabled, msg.trap_id)
+        except ValueError as exc:
+            self.error(f"ArrayState refused: {exc}", counter="refused")
+            return
+        self.count("holograms_applied")
+
+    def _answer(self, query: zenoh.Query, action: Any) -> None:
+        """Run ``action()`` and reply with its message, or an error reply naming the field."""
+        try:
+            msg = action()
+        except (QueryError, ValueError) as exc:
+            self.error(f"query {query.key_expr}: {exc}", counter="queries_refused")
+            query.reply_err(str(exc).encode())
+            return
+        self.count("queries")
+        self.reply(query, msg)
+
+    def on_reset(self, query: zenoh.Query) -> None:
+        def action() -> m.SimTruth:
+            p = query_params(query, ("seed",))
+            seed = None
+            if "seed" in p:
+                try:
+                    seed = int(p["seed"])
+                except ValueError as exc:
+                    raise QueryError(f"parameter 'seed' = {p['seed']!r}: not an integer") from exc
+            with self.world_lock:
+                self.twin.reset(seed)
+                if self.camera_pair is not None:
+                    self.camera_pair.new_episode(self.twin.rng["imaging"])
+                truth = self.truth_message()
+            self.truth_pub.put(truth)
+            return truth
+
+        self._answer(query, action)
+
+    def on_drop(self, query: zenoh.Query) -> None:
+        def action() -> m.SimTruth:
+            p = query_params(query, ("x", "y", "z", "vx", "vy", "vz"))
+            pos = float_params(p, ("x", "y", "z"))
+            vel = float_params(p, ("vx", "vy", "vz"))
+            if vel is not None and pos is None:
+                raise QueryError("parameters vx, vy, vz: need x, y, z as well")
+            with self.world_lock:
+                self.twin.drop(pos, vel)
+                truth = self.truth_message()
+            self.count("drops")
+            self.truth_pub.put(truth)
+            return truth
+
+        self._answer(query, action)
+
+    def on_truth(self, query: zenoh.Query) -> None:
+        def action() -> m.SimTruth:
+            query_params(query, ())
+            with self.world_lock:
+                return self.truth_message()
+
+        self._answer(query, action)
+
+    def on_hydrophone(self, query: zenoh.Query) -> None:
+        def action() -> Any:
+            if self.hydrophone_msg is None:
+                raise QueryError(
+                    "hydrophone: common.messages has no HydrophoneReading message yet"
+                )
+            p = query_params(query, ("x", "y", "z", "remove"))
+            stage = float_params(p, ("x", "y", "z"))
+            with self.world_lock:
+                h = self.twin.hydrophone
+                if p.get("remove", "0") not in ("0", "false"):
+                    h.installed = False
+                    return self.hydrophone_msg(
+                        stage_m=h.stage_m.copy(), pressure_pa=0.0, installed=False,
+                        t_ns=time.time_ns(),
+                    )
+                reading = self.twin.hydrophone_read(stage)
+                return self.hydrophone_msg(
+                    stage_m=h.stage_m.copy(), pressure_pa=float(reading), installed=True,
+                    t_ns=time.time_ns(),
+                )
+
+        self._answer(query, action)
+
+    # -- truth -------------------------------------------------------------------------------
+    def truth_message(self) -> m.SimTruth:
+        """The world's truth as a message (call with the world lock held)."""
+        t = self.twin.truth()
+        return m.SimTruth(
+            t_ns=time.time_ns(),
+            sim_time_s=t.sim_time_s,
+            episode=t.episode,
+            present=t.present,
+            position_m=t.position_m,
+            velocity_m_s=np.clip(t.velocity_m_s, -10.0, 10.0),
+            diameter_m=self.twin.particle.diameter_m,
+            material=self.twin.particle.material.name,
+            trigger_id=self.trigger_id,
+            array_trap_id=t.array_trap_id,
+            array_enabled=t.array_enabled,
+            real_time_factor=min(max(self.rtf, 0.0), 1e6),
+        )
+
+    # -- the physics / trigger loop -------------------------------------------------------------
+    def loop(self) -> None:
+        """Keep the world in step with the wall clock and fire the common camera trigger."""
+        dt = self.twin.dt_s
+        period = 1.0 / self.rig.camera.fps
+        batch = max(1, round(self.cfg.batch_s / dt))
+        origin = time.monotonic()
+        wall_origin_ns = time.time_ns()
+        clock_steps = 0  # steps since the service started (episodes reset the twin's own)
+        next_trigger = 0.0  # clock seconds of the next trigger
+        window: collections.deque[tuple[float, float]] = collections.deque()
+        while not self.stop_event.is_set():
+            now = time.monotonic() - origin
+            clock = clock_steps * dt
+            if clock + 1e-12 >= next_trigger:
+                self.trigger(wall_origin_ns + round(next_trigger * 1e9), now - next_trigger)
+                next_trigger += period
+                window.append((now, clock))
+                while len(window) > 2 and window[-1][0] - window[0][0] > 2.0:
+                    window.popleft()
+                if len(window) >= 2 and window[-1][0] > window[0][0]:
+                    self.rtf = (window[-1][1] - window[0][1]) / (window[-1][0] - window[0][0])
+                self.lag_s = now - clock
+                continue
+            behind = int((now - clock) / dt)
+            if behind <= 0:
+                wake = min(clock + dt, next_trigger)
+                self.stop_event.wait(max(0.0, wake - (time.monotonic() - origin)))
+                continue
+            to_trigger = max(1, math.ceil((next_trigger - clock) / dt - 1e-9))
+            n = min(behind, batch, to_trigger)
+            t0 = time.perf_counter()
+            with self.world_lock:
+                self.twin.step(n)
+            self.step_s.add((time.perf_counter() - t0) / n)
+            clock_steps += n
+            self.count("steps", n)
+
+    def trigger(self, capture_ns: int, late_s: float) -> None:
+        """One common trigger: render and publish both frames (unless too late), and truth."""
+        self.trigger_id += 1
+        with self.world_lock:
+            truth = self.truth_message()
+            scene = self.camera_pair.scene(self.twin) if self.camera_pair is not None else None
+        if scene is not None and self.camera_pair is not None:
+            if late_s > self.cfg.max_lag_s:
+                self.count("frames_late", len(self.frame_pubs))
+            else:
+                t0 = time.perf_counter()
+                shots = self.camera_pair.shoot(scene, self.twin.rng["imaging"])
+                self.render_s.add((time.perf_counter() - t0) / max(1, len(shots)))
+                trace = m.Trace(
+                    trigger_id=self.trigger_id,
+                    capture_ns=capture_ns,
+                    stamps=[m.Stamp(stage="capture", host=m.HOST, t_ns=capture_ns)],
+                )
+                for shot in shots:
+                    if shot.image is None:
+                        self.count("frames_dropped")
+                        continue
+                    t1 = time.perf_counter()
+                    self.frame_pubs[shot.camera].put(
+                        m.CameraFrame(
+                            camera=shot.camera,
+                            image=shot.image,
+                            exposure_s=self.scenario.imaging.exposure_s,
+                            trace=trace.stamped("simulator"),
+                        )
+                    )
+                    self.publish_s.add(time.perf_counter() - t1)
+                    self.count("frames_published")
+        self.truth_pub.put(truth)
+
+    def details(self) -> Any:
+        twin = getattr(self, "twin", None)
+        if twin is None:
+            return None
+        return {
+            "scenario": str(self.scenario_path),
+            "particle": twin.particle.label,
+            "episode": twin.episode,
+            "sim_time_s": round(twin.sim_time_s, 6),
+            "trigger_id": self.trigger_id,
+            "real_time_factor": round(self.rtf, 4),
+            "lag_s": round(self.lag_s, 4),
+            "physics_step_us": self.step_s.summary(1e6),
+            "render_ms_per_frame": self.render_s.summary(1e3),
+            "publish_ms_per_frame": self.publish_s.summary(1e3),
+            "field_anchors": twin.field.anchors,
+            "hydrophone_installed": twin.hydrophone.installed,
+        }
+
