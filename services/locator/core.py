@@ -108,7 +108,9 @@ class Locator:
         self.pairer = Pairer(config.pair_timeout_s)
         self.calibration: CalibrationFile = prior_calibration(rig)
         self.calibration_source = "prior"
-        self.model: CameraModel = self._select_model(self.calibration)
+        # The prior holds the Jacobian model only: it serves until a calibration arrives,
+        # whatever model is configured.
+        self.model: CameraModel = self.calibration.model("jacobian")
         prior_xyz = np.array(rig.calibration_prior.reference_xyz_m)
         self.kalman = KalmanTracker(config.tracker, prior_xyz)
         self.eq4 = ThreeFramePredictor(self._position_sigma(prior_xyz), config.tracker.max_gap_s)

@@ -46,6 +46,7 @@ class TrackerConfig:
         "prior_sigma_m": (1e-6, 1.0),
         "gate_probability": (0.5, 1.0 - 1e-12),
         "max_rejections": (1, 10**6),
+        "gate_after_updates": (0, 10**6),
         "max_gap_s": (1e-3, 3600.0),
         "hold_radius_m": (0.0, 1.0),
         "hold_natural_hz": (0.0, 1e3),
@@ -53,11 +54,14 @@ class TrackerConfig:
     }
 
     pixel_sigma_px: float = 1.0  # detection noise per image coordinate, px
-    accel_psd_m2_s3: float = 1e-6  # white-acceleration spectral density (free model)
+    accel_psd_m2_s3: float = 1e-7  # white-acceleration spectral density (free model)
     init_velocity_sigma_m_s: float = 0.05  # prior on velocity when a track starts
     prior_sigma_m: float = 0.02  # prior on a position axis no camera has seen yet
     gate_probability: float = 0.9999  # χ² gate on the innovation (per its dimension)
     max_rejections: int = 3  # rejections in a row that restart the track
+    # A young track's velocity comes from one or two frames and may still include the
+    # release transient: its first updates are not gated (pair consistency still is).
+    gate_after_updates: int = 3
     max_gap_s: float = 0.5  # no accepted measurement for longer: restart
     hold_radius_m: float = 0.003  # within this of an applied trap the particle counts as held
     hold_natural_hz: float = 2.0  # ω / 2π of the trap pull in the held process model
@@ -136,6 +140,7 @@ class KalmanTracker:
         self.trap_m: np.ndarray | None = None
         self.estimate: Estimate | None = None
         self.rejections_in_row = 0
+        self.updates = 0  # accepted updates since the track started
 
     # --- process model ------------------------------------------------------------------
 
@@ -219,13 +224,15 @@ class KalmanTracker:
         if found is None:
             self.estimate = self._start(t_ns, model, uv, rows)
             self.rejections_in_row = 0
+            self.updates = 0
             return UpdateResult("started", 0.0, self.estimate)
         pred, y, H, S, d2 = found
-        if d2 > self.gate(len(list(rows))):
+        if self.updates >= cfg.gate_after_updates and d2 > self.gate(len(list(rows))):
             self.rejections_in_row += 1
             if self.rejections_in_row >= cfg.max_rejections:
                 self.estimate = self._start(t_ns, model, uv, rows)
                 self.rejections_in_row = 0
+                self.updates = 0
                 return UpdateResult("started", d2, self.estimate)
             return UpdateResult("rejected", d2, None)
         R = np.eye(len(y)) * cfg.pixel_sigma_px**2
@@ -235,12 +242,14 @@ class KalmanTracker:
         P = IKH @ pred.P @ IKH.T + K @ R @ K.T  # Joseph form: stays symmetric positive
         self.estimate = Estimate(t_ns, x, 0.5 * (P + P.T), self.is_held(x))
         self.rejections_in_row = 0
+        self.updates += 1
         return UpdateResult("accepted", d2, self.estimate)
 
     def reset(self) -> None:
         """Forget the track (a new particle, or the operator asked)."""
         self.estimate = None
         self.rejections_in_row = 0
+        self.updates = 0
 
 
 class ThreeFramePredictor:
