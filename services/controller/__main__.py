@@ -1,0 +1,144 @@
+"""``python -m services.controller``: the trapping controller service (paper, Fig. 9).
+
+Wires :class:`~services.controller.machine.TrappingMachine` to Zenoh on the shared runtime:
+
+- in: ``locator/state`` (ParticleState), ``locator/prediction`` (Prediction),
+  ``timing/estimate`` (TimingEstimate), ``gateway/applied`` (Applied),
+  ``controller/command`` (ControllerCommand, the operator), and the liveliness tokens of the
+  configured dependencies (locator, hologram, gateway);
+- out: ``controller/trap`` (TrapCommand, its trace stamped "controller" for the timing
+  service's t_trans), ``controller/state`` (ControllerState on every transition, on every
+  refused command and every ``state_period_s``), ``controller/heartbeat`` (Heartbeat at
+  ``heartbeat_hz`` for the gateway's watchdog).
+
+Status details carry the state, the reason for the last transition, the trap, the
+dependencies and the last refusal (also the status's last_error).
+"""
+
+from __future__ import annotations
+
+import sys
+import threading
+import time
+from typing import Any
+
+from common import messages as m
+from common.keys import Keys, Topic
+from common.runtime import Service
+from services.controller.config import ControllerConfig
+from services.controller.machine import Output, TrappingMachine
+
+
+class ControllerService(Service):
+    """The trapping controller."""
+
+    NAME = "controller"
+    CONFIG = ControllerConfig
+    TICK_S = 0.02  # time-outs, heartbeat and periodic state run on this tick
+
+    def setup(self) -> None:
+        # Trap ids start from the wall clock (µs) so that a restarted controller never reuses
+        # an id the gateway or the locator still remember.
+        self.machine = TrappingMachine(self.rig, self.cfg, first_trap_id=time.time_ns() // 1000)
+        self.lock = threading.Lock()
+        self.seq = 0
+        self.next_beat = 0.0
+        self.next_state = 0.0
+        k = self.keys
+        self.pub_trap = self.publisher("controller", Topic.TRAP)
+        self.pub_state = self.publisher("controller", Topic.STATE)
+        self.pub_beat = self.publisher("controller", Topic.HEARTBEAT)
+        self.subscribe(k.topic("locator", Topic.STATE), m.ParticleState,
+                       lambda msg: self._feed(self.machine.particle, msg))
+        self.subscribe(k.topic("locator", Topic.PREDICTION), m.Prediction,
+                       lambda msg: self._feed(self.machine.prediction, msg))
+        self.subscribe(k.topic("gateway", Topic.APPLIED), m.Applied,
+                       lambda msg: self._feed(self.machine.applied_event, msg))
+        self.subscribe(k.topic("timing", Topic.ESTIMATE), m.TimingEstimate, self._on_timing)
+        self.subscribe(k.topic("controller", Topic.COMMAND), m.ControllerCommand,
+                       lambda msg: self._feed(self.machine.command, msg))
+        self._watchers = [
+            self.session.liveliness().declare_subscriber(
+                k.alive(name), self._on_alive, history=True
+            )
+            for name in self.cfg.dependency_list()
+        ]
+        self.state = self.machine.state
+
+    # -- inputs ---------------------------------------------------------------------------
+    def _on_timing(self, est: m.TimingEstimate) -> None:
+        with self.lock:
+            self.machine.timing(est)
+
+    def _on_alive(self, sample: Any) -> None:
+        try:
+            _, service, _ = Keys.parse_alive(str(sample.key_expr))
+        except ValueError as exc:
+            self.error(f"liveliness: {exc}")
+            return
+        alive = str(sample.kind).endswith("PUT")
+        self.log.info("dependency %s %s", service, "alive" if alive else "gone")
+        self._feed(lambda s, now: self.machine.dependency(s, alive, now), service)
+
+    def _feed(self, method: Any, msg: Any) -> None:
+        """Run one machine input under the lock and send what it produced."""
+        with self.lock:
+            out = method(msg, time.time_ns())
+            self._send(out)
+
+    def _send(self, out: Output) -> None:
+        for cmd in out.traps:
+            self.pub_trap.put(cmd)
+            self.count(f"traps.{cmd.kind}")
+        for st in out.states:
+            self.pub_state.put(st)
+            if st.state != st.previous:
+                self.log.info("%s → %s: %s", st.previous, st.state, st.reason)
+        for note in out.notes:
+            self.log.info("%s", note)
+        if out.refused:
+            self.error(out.refused, counter="refused_commands")
+        self.state = self.machine.state
+
+    # -- periodic work --------------------------------------------------------------------
+    def tick(self) -> None:
+        now = time.monotonic()
+        with self.lock:
+            self._send(self.machine.tick(time.time_ns()))
+            beat = self.machine.heartbeat_enabled
+            if now >= self.next_state:
+                self.next_state = now + self.cfg.state_period_s
+                self.pub_state.put(self.machine.snapshot(time.time_ns()))
+        if now >= self.next_beat:
+            self.next_beat = now + 1.0 / self.cfg.heartbeat_hz
+            if beat:
+                self.seq += 1
+                self.pub_beat.put(m.Heartbeat(service=self.NAME, seq=self.seq,
+                                              t_ns=time.time_ns()))
+            else:
+                self.count("heartbeats_withheld")
+
+    def teardown(self) -> None:
+        for w in self._watchers:
+            w.undeclare()
+        # Leave the array off when the controller stops (best effort: the session still works).
+        with self.lock:
+            if self.machine.state != "idle":
+                self._send(self.machine.command(m.ControllerCommand(action="disarm"),
+                                                time.time_ns()))
+
+    def details(self) -> Any:
+        machine = getattr(self, "machine", None)
+        if machine is None:
+            return None
+        with self.lock:
+            return machine.details()
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Entry point (``python -m services.controller``)."""
+    return ControllerService.main(argv)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

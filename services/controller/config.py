@@ -1,0 +1,73 @@
+"""Options of the trapping controller (``deploy/config/controller.toml``; SI units)."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any, ClassVar
+
+STRATEGIES = ("paper", "intercept")
+# Operator's material choice → trap kind (paper, Section III): positive-contrast particles
+# (PS) sit in the pressure null of the octahedral trap, negative-contrast ones (PDMS) in a
+# single focus.
+TRAP_OF_MATERIAL = {"positive": "octahedron", "negative": "focus"}
+
+
+@dataclass(frozen=True)
+class ControllerConfig:
+    """Every option of the controller; loaded and validated by the runtime's config loader."""
+
+    RULES: ClassVar[dict[str, Any]] = {
+        "strategy": STRATEGIES,
+        "acquire_frames": (1, 100),
+        "zone_radius_octahedron_m": (1e-5, 0.02),
+        "zone_radius_focus_m": (1e-5, 0.02),
+        "rest_speed_m_s": (0.0, 1.0),
+        "confirm_s": (0.0, 60.0),
+        "lost_after_s": (0.01, 60.0),
+        "placing_timeout_s": (0.01, 600.0),
+        "max_attempts": (1, 1000),
+        "heartbeat_hz": (0.1, 1000.0),
+        "state_period_s": (0.05, 3600.0),
+        "dependencies": r"^[A-Za-z0-9_\-]*(,[A-Za-z0-9_\-]+)*$",
+        "replace_min_move_m": (0.0, 0.01),
+        "intercept_lead_s": (0.0, 5.0),
+        "replan_fraction": (0.0, 10.0),
+        "max_replans": (0, 1000),
+    }
+
+    strategy: str = "intercept"  # default placement strategy ("paper" or "intercept")
+    acquire_frames: int = 3  # consecutive stereo (HV) states before placing (paper: 3)
+    # Trapping zone radius around the applied trap's centre, per trap kind (m). The octahedron
+    # of 2.4 mm diameter holds PS within ~0.2 mm (Table I); PDMS sits 1.6-2.5 mm above the
+    # focus where radiation force balances streaming (Table I), so its zone is larger.
+    zone_radius_octahedron_m: float = 0.0012
+    zone_radius_focus_m: float = 0.0035
+    rest_speed_m_s: float = 0.001  # "at rest": estimated speed below this (m/s)
+    confirm_s: float = 0.5  # in the zone and at rest this long → holding (s)
+    lost_after_s: float = 0.6  # no particle state this long while trapping → lost (s)
+    placing_timeout_s: float = 3.0  # placing that never reaches the zone → lost (s)
+    max_attempts: int = 3  # placements before giving up (state "failed")
+    require_applied: bool = True  # the zone is around the trap the gateway reports applied
+    off_on_retry: bool = True  # switch the array off when a placement is lost
+    heartbeat_hz: float = 5.0  # Heartbeat rate for the gateway's watchdog
+    # In fault with the hologram service gone an "off" command cannot reach the array: stop
+    # the heartbeat so that the gateway's watchdog switches the array off.
+    fault_stops_heartbeat: bool = True
+    state_period_s: float = 1.0  # ControllerState is re-published this often (late joiners)
+    dependencies: str = "locator,hologram,gateway"  # services watched by liveliness
+    # "paper" strategy: a new prediction re-places the trap only if it moved at least this (m)
+    replace_min_move_m: float = 1.0e-4
+    # "intercept" strategy: the particle should reach the trap this long after the field is
+    # up at the p90 of t_trans (s); re-plan when the predicted path misses the trap by more
+    # than replan_fraction × zone radius, at most max_replans times per placement.
+    intercept_lead_s: float = 0.1
+    replan_fraction: float = 0.5
+    max_replans: int = 3
+
+    def zone_radius_m(self, kind: str) -> float:
+        """The trapping zone radius of a trap kind (m)."""
+        return self.zone_radius_focus_m if kind == "focus" else self.zone_radius_octahedron_m
+
+    def dependency_list(self) -> tuple[str, ...]:
+        """``dependencies`` as a tuple of service names."""
+        return tuple(s for s in self.dependencies.split(",") if s)

@@ -1,0 +1,437 @@
+"""The trapping controller's state machine (the paper's Fig. 9), with no Zenoh inside.
+
+It is fed catalogue messages and the wall clock (``now_ns``, ``time.time_ns()``; the same
+clock the messages' stamps use) and answers with an :class:`Output`: the trap commands to
+send and the state changes to publish. The service in ``__main__.py`` only moves messages.
+
+States and transitions::
+
+    idle ──arm(material)──► armed ──first stereo state──► acquiring
+    acquiring ──acquire_frames consecutive stereo states (consecutive triggers)──► placing
+    placing ──particle inside the zone of the applied trap──► confirming
+    confirming ──in the zone and slower than rest_speed for confirm_s──► holding
+    placing / confirming / holding ──lost (no state for lost_after_s, left the zone,
+        placing timed out, the strategy's path misses)──► lost ──► acquiring (retry)
+        or, after max_attempts placements, ──► failed (array off, reason kept)
+    any armed state ──a dependency's liveliness token gone──► fault (array off) ──all
+        back──► armed
+    any state but idle ──disarm──► idle (array off)
+
+The operator's material picks the trap: positive contrast (PS) → "octahedron", negative
+(PDMS) → "focus" (paper, Section III). Every trap position is clamped into
+``rig.workspace`` and the clamp is reported. Commands that make no sense in the current
+state are refused with a reason (``Output.refused``) and change nothing.
+"""
+
+from __future__ import annotations
+
+from collections import OrderedDict
+from dataclasses import dataclass, field, fields, replace
+from typing import Any
+
+import numpy as np
+
+from common import messages as m
+from common.rig import RigConfig
+from services.controller.config import STRATEGIES, TRAP_OF_MATERIAL, ControllerConfig
+from services.controller.strategy import (
+    Latency,
+    Strategy,
+    clamp_to_workspace,
+    make_strategy,
+)
+
+STAGE = "controller"  # the stamp the timing service measures t_trans from
+
+IDLE, ARMED, ACQUIRING, PLACING = "idle", "armed", "acquiring", "placing"
+CONFIRMING, HOLDING, LOST, FAILED, FAULT = "confirming", "holding", "lost", "failed", "fault"
+STATES = (IDLE, ARMED, ACQUIRING, PLACING, CONFIRMING, HOLDING, LOST, FAILED, FAULT)
+TRAPPING = (PLACING, CONFIRMING, HOLDING)  # a trap is (being) placed for the particle
+ARMED_STATES = (ARMED, ACQUIRING, PLACING, CONFIRMING, HOLDING)
+OFF_PATH = ("hologram", "gateway")  # services an "off" command must pass to reach the array
+
+
+@dataclass
+class Output:
+    """What one input produced: trap commands to send, state changes to publish, the reason
+    an operator command was refused (empty when accepted) and notes worth logging."""
+
+    traps: list[m.TrapCommand] = field(default_factory=list)
+    states: list[m.ControllerState] = field(default_factory=list)
+    refused: str = ""
+    notes: list[str] = field(default_factory=list)
+
+    def extend(self, other: Output) -> None:
+        self.traps += other.traps
+        self.states += other.states
+        self.notes += other.notes
+        self.refused = self.refused or other.refused
+
+
+@dataclass(frozen=True)
+class PlacedTrap:
+    """A trap the controller commanded: id, kind, position (m, {C_T})."""
+
+    trap_id: int
+    kind: str
+    position_m: np.ndarray
+
+
+def _mm(x: np.ndarray | float) -> str:
+    if isinstance(x, np.ndarray):
+        return "[" + ", ".join(f"{v * 1e3:.3f}" for v in x) + "] mm"
+    return f"{x * 1e3:.3f} mm"
+
+
+def override_config(cfg: ControllerConfig, params: dict[str, float]) -> ControllerConfig:
+    """``cfg`` with numeric fields replaced from an arm command's ``params``; ValueError
+    naming the field and value for unknown fields, wrong types or values outside RULES."""
+    known = {f.name: f for f in fields(cfg)}
+    changes: dict[str, Any] = {}
+    for name, value in params.items():
+        if name not in known:
+            raise ValueError(f"param '{name}' = {value!r}: not a controller option")
+        default = getattr(cfg, name)
+        if isinstance(default, bool) or not isinstance(default, int | float):
+            raise ValueError(f"param '{name}' = {value!r}: not a numeric option")
+        if isinstance(default, int):
+            if float(value) != int(value):
+                raise ValueError(f"param '{name}' = {value!r}: expected an integer")
+            value = int(value)
+        lo, hi = ControllerConfig.RULES.get(name, (-np.inf, np.inf))
+        if not lo <= value <= hi:
+            raise ValueError(f"param '{name}' = {value!r}: must lie in [{lo}, {hi}]")
+        changes[name] = value
+    return replace(cfg, **changes)
+
+
+class TrappingMachine:
+    """The controller's logic (module docstring). Not thread-safe: the service locks."""
+
+    def __init__(
+        self, rig: RigConfig, cfg: ControllerConfig, first_trap_id: int = 1
+    ) -> None:
+        self.rig, self.base_cfg, self.cfg = rig, cfg, cfg
+        self.state, self.previous, self.reason = IDLE, IDLE, "started"
+        self.material, self.kind = "", ""
+        self.strategy: Strategy = make_strategy(cfg.strategy, rig, cfg)
+        self.attempts = 0
+        self.next_trap_id = first_trap_id
+        self.placement_first_id = first_trap_id  # traps of the current placement: id ≥ this
+        self.commanded: OrderedDict[int, PlacedTrap] = OrderedDict()
+        self.current: PlacedTrap | None = None  # last trap commanded in this placement
+        self.applied: PlacedTrap | None = None  # last trap the gateway reported applied
+        self.streak = 0
+        self.last_trigger: int | None = None
+        self.last_seen_ns: int | None = None
+        self.placing_since_ns = 0
+        self.zone_since_ns: int | None = None
+        self.latest_prediction: m.Prediction | None = None
+        self.used_trigger = -1  # trigger of the last prediction a strategy decided on
+        self.estimate: m.TimingEstimate | None = None
+        self.deps: dict[str, bool] = {name: False for name in cfg.dependency_list()}
+        self.last_refusal = ""
+        self.last_note = ""
+        self.clamps = 0
+        self.t_changed_ns = 0
+
+    # -- views --------------------------------------------------------------------------
+    def snapshot(self, now_ns: int) -> m.ControllerState:
+        """The current state as a ControllerState (reason of the last transition)."""
+        return m.ControllerState(
+            state=self.state, previous=self.previous, reason=self.reason,
+            material=self.material, strategy=self.strategy.name,
+            trap_id=self.current.trap_id if self.current else 0, attempts=self.attempts,
+            t_ns=now_ns,
+        )
+
+    @property
+    def heartbeat_enabled(self) -> bool:
+        """False in fault when the off command cannot reach the array: the gateway's
+        watchdog then switches it off (``fault_stops_heartbeat``)."""
+        return not (
+            self.state == FAULT and self.cfg.fault_stops_heartbeat and not self._off_path_up()
+        )
+
+    def details(self) -> dict[str, Any]:
+        """Runtime details for the status queryable."""
+        def trap(t: PlacedTrap | None) -> Any:
+            if t is None:
+                return None
+            return {"trap_id": t.trap_id, "kind": t.kind, "position_m": t.position_m.tolist()}
+
+        return {
+            "state": self.state, "previous": self.previous, "reason": self.reason,
+            "material": self.material, "trap_kind": self.kind, "strategy": self.strategy.name,
+            "attempts": self.attempts, "max_attempts": self.cfg.max_attempts,
+            "streak": self.streak, "trap": trap(self.current), "applied": trap(self.applied),
+            "dependencies": dict(self.deps), "heartbeat": self.heartbeat_enabled,
+            "last_refusal": self.last_refusal, "last_note": self.last_note,
+            "clamped_targets": self.clamps,
+        }
+
+    # -- helpers ------------------------------------------------------------------------
+    def _go(self, state: str, reason: str, now_ns: int, out: Output) -> None:
+        self.previous, self.state, self.reason = self.state, state, reason
+        self.t_changed_ns = now_ns
+        out.states.append(self.snapshot(now_ns))
+
+    def _missing(self) -> list[str]:
+        return [name for name, up in self.deps.items() if not up]
+
+    def _off_path_up(self) -> bool:
+        return all(self.deps.get(name, True) for name in OFF_PATH)
+
+    def _command(self, kind: str, position_m: np.ndarray, trace: m.Trace | None,
+                 out: Output) -> PlacedTrap:
+        trap = PlacedTrap(self.next_trap_id, kind, np.asarray(position_m, dtype=float))
+        self.next_trap_id += 1
+        out.traps.append(m.TrapCommand(
+            trap_id=trap.trap_id, kind=kind, position_m=trap.position_m.copy(), params={},
+            trace=trace,
+        ))
+        self.commanded[trap.trap_id] = trap
+        while len(self.commanded) > 64:
+            self.commanded.popitem(last=False)
+        if not self.cfg.require_applied and kind != "off":
+            self.applied = trap
+        return trap
+
+    def _off(self, out: Output) -> None:
+        centre = (np.asarray(self.rig.workspace.min_m) + np.asarray(self.rig.workspace.max_m)) / 2
+        pos = self.current.position_m if self.current is not None else centre
+        self._command("off", pos, None, out)
+        self.current = None
+        if not self.cfg.require_applied:
+            self.applied = None
+
+    def _restart_acquisition(self) -> None:
+        self.streak, self.last_trigger, self.zone_since_ns = 0, None, None
+
+    def _enter_placing(self, now_ns: int, out: Output) -> None:
+        self.attempts += 1
+        self.strategy.reset()
+        self.placement_first_id = self.next_trap_id
+        self.current = None
+        self.placing_since_ns = now_ns
+        self.zone_since_ns = None
+        self._go(PLACING, f"{self.streak} consecutive stereo detections: placing "
+                          f"({self.strategy.name}, attempt {self.attempts}/"
+                          f"{self.cfg.max_attempts})", now_ns, out)
+        pred = self.latest_prediction
+        if pred is not None and pred.trace.trigger_id >= (self.last_trigger or 0):
+            self._decide(pred, now_ns, out)
+
+    def _lose(self, why: str, now_ns: int, out: Output) -> None:
+        self._go(LOST, why, now_ns, out)
+        if self.attempts >= self.cfg.max_attempts:
+            self._off(out)
+            self._restart_acquisition()
+            self._go(FAILED, f"gave up after {self.attempts} attempts; last: {why}", now_ns, out)
+            return
+        if self.cfg.off_on_retry:
+            self._off(out)
+        self._restart_acquisition()
+        self._go(ACQUIRING, f"retry after: {why}", now_ns, out)
+
+    def _zone_trap(self) -> PlacedTrap | None:
+        """The applied trap of the current placement, if any."""
+        t = self.applied
+        if t is None or t.trap_id < self.placement_first_id or t.kind == "off":
+            return None
+        return t
+
+    def _fault(self, why: str, now_ns: int, out: Output) -> None:
+        if self._off_path_up():
+            self._off(out)
+        else:
+            self.current = None
+        self._restart_acquisition()
+        self._go(FAULT, why, now_ns, out)
+
+    def _decide(self, pred: m.Prediction, now_ns: int, out: Output) -> None:
+        self.used_trigger = pred.trace.trigger_id
+        latency = Latency.of(self.estimate, self.rig)
+        decision = self.strategy.decide(pred, latency, now_ns, self.cfg.zone_radius_m(self.kind))
+        if decision.note:
+            self.last_note = decision.note
+        if decision.action == "miss":
+            self._lose(f"strategy {self.strategy.name}: {decision.note}", now_ns, out)
+            return
+        if decision.action != "place":
+            return
+        if decision.clamped:
+            self.clamps += 1
+            out.notes.append(f"trap target clamped: {decision.note}")
+        pos, _ = clamp_to_workspace(self.rig, decision.position_m)  # never outside, whatever
+        self.current = self._command(self.kind, pos, pred.trace.stamped(STAGE), out)
+
+    # -- inputs -------------------------------------------------------------------------
+    def command(self, cmd: m.ControllerCommand, now_ns: int) -> Output:
+        """An operator command (arm, disarm, reset)."""
+        out = Output()
+        s = self.state
+        if cmd.action == "arm":
+            if s not in (IDLE, FAILED):
+                return self._refuse(f"arm refused in state {s}: already armed (disarm first)", out)
+            if cmd.material not in TRAP_OF_MATERIAL:
+                return self._refuse("arm refused: field 'material' = "
+                                    f"{cmd.material!r}: choose 'positive' (PS) or "
+                                    "'negative' (PDMS)", out)
+            name = cmd.strategy or self.base_cfg.strategy
+            if name not in STRATEGIES:
+                return self._refuse(f"arm refused: field 'strategy' = {name!r}: must be one "
+                                    f"of {', '.join(STRATEGIES)}", out)
+            try:
+                cfg = override_config(self.base_cfg, dict(cmd.params))
+            except ValueError as exc:
+                return self._refuse(f"arm refused: {exc}", out)
+            self.cfg = replace(cfg, strategy=name)
+            self.strategy = make_strategy(name, self.rig, self.cfg)
+            self.material, self.kind = cmd.material, TRAP_OF_MATERIAL[cmd.material]
+            self.attempts = 0
+            self._restart_acquisition()
+            self._go(ARMED, f"armed by operator: {self.material} contrast → {self.kind} trap, "
+                            f"strategy {name}", now_ns, out)
+            missing = self._missing()
+            if missing:
+                self._fault(f"waiting for {', '.join(missing)} (no liveliness token)",
+                            now_ns, out)
+            return out
+        if cmd.action == "disarm":
+            if s == IDLE:
+                return self._refuse("disarm refused: already idle (the array is off)", out)
+            self._off(out)
+            self._restart_acquisition()
+            self._go(IDLE, "disarmed by operator: array off", now_ns, out)
+            return out
+        # reset
+        if s == FAILED:
+            self.attempts = 0
+            self._restart_acquisition()
+            self._go(ARMED, "reset by operator after failure", now_ns, out)
+            return out
+        if s == FAULT:
+            return self._refuse(f"reset refused: still waiting for {', '.join(self._missing())}",
+                                out)
+        return self._refuse(f"reset refused in state {s}: reset clears failed or fault only; "
+                            "use disarm", out)
+
+    def _refuse(self, why: str, out: Output) -> Output:
+        self.last_refusal = why
+        out.refused = why
+        out.states.append(replace(self.snapshot(self.t_changed_ns), previous=self.state,
+                                  reason=why))
+        return out
+
+    def timing(self, est: m.TimingEstimate) -> None:
+        """The latest latency estimate (the intercept strategy's p90 of t_trans)."""
+        self.estimate = est
+
+    def particle(self, st: m.ParticleState, now_ns: int) -> Output:
+        """A ParticleState from the locator."""
+        out = Output()
+        self.last_seen_ns = now_ns
+        stereo = st.cameras == "HV"
+        tid = st.trace.trigger_id
+        t_ns = st.t_ns or now_ns
+        if self.state == ARMED and stereo:
+            self.streak, self.last_trigger = 1, tid
+            self._go(ACQUIRING, "particle seen by both cameras", now_ns, out)
+            if self.streak >= self.cfg.acquire_frames:
+                self._enter_placing(now_ns, out)
+        elif self.state == ACQUIRING:
+            if not stereo:
+                self._restart_acquisition()
+            elif self.last_trigger is None or tid != self.last_trigger:
+                consecutive = self.last_trigger is not None and tid == self.last_trigger + 1
+                self.streak = self.streak + 1 if consecutive else 1
+                self.last_trigger = tid
+                if self.streak >= self.cfg.acquire_frames:
+                    self._enter_placing(now_ns, out)
+        elif self.state in TRAPPING and stereo:
+            self._zone_check(st, t_ns, now_ns, out)
+        return out
+
+    def _zone_check(self, st: m.ParticleState, t_ns: int, now_ns: int, out: Output) -> None:
+        trap = self._zone_trap()
+        if trap is None:
+            return
+        radius = self.cfg.zone_radius_m(trap.kind)
+        dist = float(np.linalg.norm(st.position_m - trap.position_m))
+        speed = float(np.linalg.norm(st.velocity_m_s))
+        inside = dist <= radius
+        if self.state == PLACING:
+            if inside:
+                self.zone_since_ns = t_ns if speed < self.cfg.rest_speed_m_s else None
+                self._go(CONFIRMING, f"particle {_mm(dist)} from trap {trap.trap_id} (zone "
+                                     f"{_mm(radius)})", now_ns, out)
+            return
+        if not inside:
+            where = "while held" if self.state == HOLDING else "while confirming"
+            self._lose(f"particle left the trapping zone {where}: {_mm(dist)} from trap "
+                       f"{trap.trap_id} > {_mm(radius)}", now_ns, out)
+            return
+        if self.state == CONFIRMING:
+            if speed >= self.cfg.rest_speed_m_s:
+                self.zone_since_ns = None
+                return
+            if self.zone_since_ns is None:
+                self.zone_since_ns = t_ns
+            rest_s = (t_ns - self.zone_since_ns) * 1e-9
+            if rest_s >= self.cfg.confirm_s:
+                self._go(HOLDING, f"held: in the zone ({_mm(dist)} from trap {trap.trap_id}) "
+                                  f"and at rest for {rest_s:.2f} s", now_ns, out)
+
+    def prediction(self, pred: m.Prediction, now_ns: int) -> Output:
+        """A Prediction from the locator: the strategy places the trap while placing."""
+        out = Output()
+        self.latest_prediction = pred
+        if self.state == PLACING and pred.trace.trigger_id > self.used_trigger:
+            self._decide(pred, now_ns, out)
+        return out
+
+    def applied_event(self, ev: m.Applied, now_ns: int) -> Output:
+        """The gateway's report that a hologram was committed on every board."""
+        out = Output()
+        if not ev.ok:
+            out.notes.append(f"trap {ev.trap_id} not applied: {ev.error}")
+            return out
+        if not ev.enabled:
+            self.applied = None
+            return out
+        trap = self.commanded.get(ev.trap_id)
+        if trap is not None:
+            self.applied = trap
+        return out
+
+    def dependency(self, service: str, alive: bool, now_ns: int) -> Output:
+        """A liveliness change of a service (only the configured dependencies matter)."""
+        out = Output()
+        if service not in self.deps or self.deps[service] == alive:
+            return out
+        self.deps[service] = alive
+        if not alive and self.state in ARMED_STATES:
+            self._fault(f"{service} gone (liveliness token deleted) during {self.state}",
+                        now_ns, out)
+        elif alive and self.state == FAULT and not self._missing():
+            self._off(out)
+            self._go(ARMED, f"recovered: {service} back, all of "
+                            f"{', '.join(self.deps)} alive", now_ns, out)
+        return out
+
+    def tick(self, now_ns: int) -> Output:
+        """Time-outs: no particle state for lost_after_s, placing for too long."""
+        out = Output()
+        silent_s = (now_ns - self.last_seen_ns) * 1e-9 if self.last_seen_ns else 0.0
+        if self.state in TRAPPING and silent_s > self.cfg.lost_after_s:
+            self._lose(f"no particle state for {silent_s:.2f} s", now_ns, out)
+        elif (
+            self.state == PLACING
+            and (now_ns - self.placing_since_ns) * 1e-9 > self.cfg.placing_timeout_s
+        ):
+            self._lose(f"particle not in the trapping zone within "
+                       f"{self.cfg.placing_timeout_s:.2f} s", now_ns, out)
+        elif self.state == ACQUIRING and self.streak and silent_s > self.cfg.lost_after_s:
+            self._restart_acquisition()
+        return out
