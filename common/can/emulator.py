@@ -60,6 +60,7 @@ class EmulatorCounters:
     malformed: int = 0
     acks: int = 0
     commits: int = 0
+    late_max_s: float = 0.0  # longest delay between an event's due time and its handling
 
 
 class EmulatorCore:
@@ -104,6 +105,7 @@ class EmulatorCore:
         out: list[Transmit | ArrayEvent] = []
         while self._events and self._events[0][0] <= t_s:
             t, _, kind, frame = heapq.heappop(self._events)
+            self.counters.late_max_s = max(self.counters.late_max_s, t_s - t)
             if kind == "rx":
                 self._deliver(t, frame, out)
             elif kind == "ack":

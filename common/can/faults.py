@@ -18,10 +18,12 @@ from dataclasses import dataclass
 from typing import ClassVar
 
 from common.can.frame import Frame
+from common.rig import ConfigError
 
 
 def parse_board_list(text: str, field: str, n_boards: int) -> frozenset[int]:
-    """``"1,3"`` → {1, 3}; each entry must be a board index < ``n_boards``."""
+    """``"1,3"`` → {1, 3}; each entry must be a board index < ``n_boards`` (else
+    :class:`~common.rig.ConfigError` naming the field)."""
     out: set[int] = set()
     for part in (s.strip() for s in text.split(",")):
         if not part:
@@ -29,9 +31,9 @@ def parse_board_list(text: str, field: str, n_boards: int) -> frozenset[int]:
         try:
             b = int(part)
         except ValueError:
-            raise ValueError(f"{field} = {text!r}: {part!r} is not a board index") from None
+            raise ConfigError(f"{field} = {text!r}: {part!r} is not a board index") from None
         if not 0 <= b < n_boards:
-            raise ValueError(f"{field} = {text!r}: board {b} outside 0..{n_boards - 1}")
+            raise ConfigError(f"{field} = {text!r}: board {b} outside 0..{n_boards - 1}")
         out.add(b)
     return frozenset(out)
 
@@ -58,9 +60,9 @@ class FaultConfig:
         for name in ("drop_rate", "corrupt_rate"):
             v = getattr(self, name)
             if not 0.0 <= v <= 1.0:
-                raise ValueError(f"faults.{name} = {v!r}: must lie in [0, 1]")
+                raise ConfigError(f"faults.{name} = {v!r}: must lie in [0, 1]")
         if self.slow_delay_s < 0:
-            raise ValueError(f"faults.slow_delay_s = {self.slow_delay_s!r}: must be ≥ 0 s")
+            raise ConfigError(f"faults.slow_delay_s = {self.slow_delay_s!r}: must be ≥ 0 s")
 
 
 class FaultInjector:

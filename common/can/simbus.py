@@ -42,6 +42,13 @@ class SimulatedLink:
             else:
                 self.events.append(out)
 
+    def sleep(self, seconds: float) -> None:
+        end = self.t_s + max(0.0, seconds)
+        while (nxt := self.core.next_time()) is not None and nxt <= end:
+            self.t_s = max(self.t_s, nxt)
+            self._run_until(self.t_s)
+        self.t_s = end
+
     def recv(self, timeout_s: float) -> Frame | None:
         deadline = self.t_s + max(0.0, timeout_s)
         while not self.inbox:

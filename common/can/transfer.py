@@ -15,6 +15,10 @@ carries them. With ``abort_superseded`` the sender stops sending chunks instead;
 never sends CHECK or COMMIT for it, the boards keep driving the previous hologram, and the next
 BEGIN discards the partial back buffers.
 
+Pacing: the sender keeps at most ``tx_window_s`` of (unstuffed) wire time queued ahead of the
+bus, like a short socketcan transmit queue: the CPU work of sending is spread over the
+transfer instead of one burst, and a superseded hologram can still be abandoned.
+
 Timeouts follow the wire-time model: an ACK is due by the worst-case wire time of everything
 the sender has queued plus the ACK frames themselves, plus ``ack_margin_s``.
 """
@@ -48,6 +52,9 @@ class Link(Protocol):
     def now_ns(self) -> int:
         """Monotonic time, ns (the clock timeouts and stamps use)."""
 
+    def sleep(self, seconds: float) -> None:
+        """Let ``seconds`` pass (frames received meanwhile stay queued for :meth:`recv`)."""
+
 
 @dataclass(frozen=True)
 class SenderConfig:
@@ -55,11 +62,13 @@ class SenderConfig:
 
     max_retries: int = 3  # extra rounds after the first, for buffers and for the commit each
     ack_margin_s: float = 0.02  # ACK deadline beyond the worst-case wire time, s
+    tx_window_s: float = 0.003  # keep at most this much wire time queued ahead (0: no limit)
     abort_superseded: bool = False
 
     RULES: ClassVar[dict[str, tuple[float, float]]] = {
         "max_retries": (0, 100),
         "ack_margin_s": (0.0, 10.0),
+        "tx_window_s": (0.0, 10.0),
     }
 
 
@@ -109,7 +118,8 @@ class Sender:
         self.frames_sent = 0
         self.bad_frames = 0  # received frames that failed their CRC-8 or did not parse
         self.stray_frames = 0  # well-formed frames that answered nothing we asked
-        self._free_ns = 0  # worst-case end of what is queued on the wire
+        self._free_lo_ns = 0  # earliest end of what is queued on the wire (no stuffing)
+        self._free_hi_ns = 0  # latest end of what is queued on the wire (worst stuffing)
         self._layouts: dict[int, p.Layout] = {}
         self._ack_hi_ns = int(
             1e9 * frame_time_bounds_s(self.fmt.frame(p.ACK_BASE, bytes(p.ACK_LEN)), timing)[1]
@@ -123,15 +133,20 @@ class Sender:
     # -- wire ---------------------------------------------------------------------------------
     def _send(self, frame: Frame) -> None:
         now = self.link.now_ns()
+        window = int(1e9 * self.config.tx_window_s)
+        if window and self._free_lo_ns - now > window:
+            self.link.sleep((self._free_lo_ns - now - window) / 1e9)
+            now = self.link.now_ns()
         self.link.send(frame)
         self.frames_sent += 1
-        hi = int(1e9 * frame_time_bounds_s(frame, self.timing)[1])
-        self._free_ns = max(now, self._free_ns) + hi
+        lo, hi = frame_time_bounds_s(frame, self.timing)
+        self._free_lo_ns = max(now, self._free_lo_ns) + int(1e9 * lo)
+        self._free_hi_ns = max(now, self._free_hi_ns) + int(1e9 * hi)
 
     def _deadline(self) -> int:
         """When every board's reply to the last frame sent is due at the latest."""
         n = self.tiling.n_boards
-        base = max(self.link.now_ns(), self._free_ns)
+        base = max(self.link.now_ns(), self._free_hi_ns)
         return base + n * self._ack_hi_ns + int(1e9 * self.config.ack_margin_s)
 
     def _await(

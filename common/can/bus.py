@@ -1,0 +1,174 @@
+"""python-can ``Bus`` from configuration, and the :class:`~common.can.transfer.Link` over it.
+
+Interfaces: ``socketcan`` (Linux; bit rates are set with ``ip link``, ``fd`` is passed),
+``pcan`` and ``kvaser`` (bit rates from the rig), ``virtual`` (in-process), and ``remote``
+(python-can-remote: ``can.Bus(interface="remote", channel="ws://HOST:PORT/CHANNEL")``, the
+simulated rig's bus; the server is ``python -m can_remote -i virtual -c CHANNEL -H 127.0.0.1
+-p PORT``). Only ``virtual`` and ``remote`` are exercised by the tests; the hardware
+interfaces are built from python-can's documented arguments.
+"""
+
+from __future__ import annotations
+
+import socket
+import time
+from dataclasses import dataclass
+from typing import Any, ClassVar
+
+import can
+
+from common.can.frame import Frame
+from common.can.transfer import LinkError
+
+INTERFACES = ("socketcan", "pcan", "kvaser", "virtual", "remote")
+
+
+@dataclass(frozen=True)
+class BusConfig:
+    """Which CAN interface to open (bit rates and FD come from the rig's ``can`` section)."""
+
+    interface: str = "remote"
+    channel: str = "acoustrap"  # socketcan: can0; pcan: PCAN_USBBUS1; kvaser: 0; remote: path
+    host: str = "127.0.0.1"  # remote only: the python-can-remote server
+    port: int = 54701  # remote only
+    send_retries: int = 5  # a refused send (ENOBUFS, bus error) is retried this many times
+    send_retry_wait_s: float = 0.002  # wait before each retry, s (doubles every time)
+    sample_point_pct: float = 80.0  # pcan FD bit timing
+
+    RULES: ClassVar[dict[str, Any]] = {
+        "interface": INTERFACES,
+        "port": (1, 65535),
+        "send_retries": (0, 100),
+        "send_retry_wait_s": (0.0, 1.0),
+        "sample_point_pct": (50.0, 95.0),
+    }
+
+
+def bus_kwargs(cfg: BusConfig, fd: bool, bitrate: int, data_bitrate: int) -> dict[str, Any]:
+    """Arguments of ``can.Bus`` for ``cfg`` (separate so that they can be checked)."""
+    if cfg.interface not in INTERFACES:
+        raise ValueError(f"bus.interface = {cfg.interface!r}: must be one of {INTERFACES}")
+    if cfg.interface == "remote":
+        if not cfg.host:
+            raise ValueError(f"bus.host = {cfg.host!r}: a remote bus needs the server's host")
+        kw: dict[str, Any] = {
+            "interface": "remote",
+            "channel": f"ws://{cfg.host}:{cfg.port}/{cfg.channel}",
+            "bitrate": bitrate,
+        }
+        if fd:
+            kw.update(fd=True, data_bitrate=data_bitrate)
+        return kw
+    if cfg.interface == "virtual":
+        return {"interface": "virtual", "channel": cfg.channel}
+    if cfg.interface == "socketcan":
+        return {"interface": "socketcan", "channel": cfg.channel, "fd": fd}
+    if cfg.interface == "kvaser":
+        kw = {"interface": "kvaser", "channel": int(cfg.channel), "bitrate": bitrate}
+        if fd:
+            kw.update(fd=True, data_bitrate=data_bitrate)
+        return kw
+    # pcan
+    if fd:
+        timing = can.BitTimingFd.from_sample_point(
+            f_clock=80_000_000,
+            nom_bitrate=bitrate,
+            nom_sample_point=cfg.sample_point_pct,
+            data_bitrate=data_bitrate,
+            data_sample_point=cfg.sample_point_pct,
+        )
+        return {"interface": "pcan", "channel": cfg.channel, "timing": timing}
+    return {"interface": "pcan", "channel": cfg.channel, "bitrate": bitrate}
+
+
+def open_bus(cfg: BusConfig, fd: bool, bitrate: int, data_bitrate: int) -> can.BusABC:
+    """Open the configured bus. For ``remote`` the websocket's TCP socket gets TCP_NODELAY:
+    without it small frames wait for delayed ACKs and the link's latency jumps by ~40 ms."""
+    bus = can.Bus(**bus_kwargs(cfg, fd, bitrate, data_bitrate))
+    sock = getattr(bus, "socket", None)
+    if cfg.interface == "remote" and isinstance(sock, socket.socket):
+        sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
+    return bus
+
+
+def to_message(frame: Frame) -> can.Message:
+    return can.Message(
+        arbitration_id=frame.arbitration_id,
+        data=frame.data,
+        is_extended_id=frame.extended,
+        is_fd=frame.is_fd,
+        bitrate_switch=frame.brs,
+    )
+
+
+def from_message(msg: can.Message) -> Frame:
+    return Frame(
+        msg.arbitration_id,
+        bytes(msg.data),
+        is_fd=bool(msg.is_fd),
+        brs=bool(msg.is_fd and msg.bitrate_switch),
+        extended=bool(msg.is_extended_id),
+    )
+
+
+class BusLink:
+    """A :class:`~common.can.transfer.Link` over a python-can bus.
+
+    A send the bus refuses (``CanOperationError``: ENOBUFS on a full socketcan queue, bus-off,
+    a closed remote socket) is retried ``send_retries`` times with doubling waits, then raised
+    as :class:`LinkError`. Error frames and frames that are not data frames are counted and
+    skipped by :meth:`recv`."""
+
+    def __init__(self, bus: can.BusABC, cfg: BusConfig) -> None:
+        self.bus = bus
+        self.cfg = cfg
+        self.send_retries_used = 0
+        self.error_frames = 0
+        self.recv_errors = 0
+
+    def now_ns(self) -> int:
+        return time.monotonic_ns()
+
+    def sleep(self, seconds: float) -> None:
+        time.sleep(max(0.0, seconds))
+
+    def send(self, frame: Frame) -> None:
+        msg = to_message(frame)
+        wait = self.cfg.send_retry_wait_s
+        for attempt in range(self.cfg.send_retries + 1):
+            try:
+                self.bus.send(msg)
+                return
+            except (can.CanError, OSError) as exc:
+                if attempt == self.cfg.send_retries:
+                    raise LinkError(
+                        f"send of frame {frame.arbitration_id:#05x} failed after "
+                        f"{attempt} retries: {type(exc).__name__}: {exc}"
+                    ) from exc
+                self.send_retries_used += 1
+                time.sleep(wait)
+                wait *= 2
+
+    def recv(self, timeout_s: float) -> Frame | None:
+        deadline = time.monotonic() + max(0.0, timeout_s)
+        while True:
+            remaining = deadline - time.monotonic()
+            try:
+                msg = self.bus.recv(max(0.0, remaining))
+            except (can.CanError, OSError) as exc:
+                self.recv_errors += 1
+                raise LinkError(f"receive failed: {type(exc).__name__}: {exc}") from exc
+            if msg is None:
+                return None
+            if msg.is_error_frame or msg.is_remote_frame:
+                self.error_frames += 1
+                if remaining <= 0:
+                    return None
+                continue
+            try:
+                return from_message(msg)
+            except ValueError:
+                self.error_frames += 1
+
+    def close(self) -> None:
+        self.bus.shutdown()

@@ -1,0 +1,157 @@
+"""``python -m services.fpga_emulator``: the FPGA boards of the simulated rig.
+
+Connects to the CAN bus (python-can-remote for the simulated rig: ``bus.interface = "remote"``,
+``bus.port``, ``bus.channel``), runs every board of the rig's tiling
+(:class:`common.can.emulator.EmulatorCore`) behind a simulated wire that delivers each frame
+when a real bus at the rig's bit rates would have, answers with ACKs on the same wire, and
+publishes the applied array (``ArrayState`` on ``acoustrap/<rig>/fpga/array``) for the
+simulator at the moment of every commit or output switch. Faults from the ``faults`` section
+(dropped / corrupted frames, slow / dead boards) are injected on the simulated wire.
+
+The trap id in ``ArrayState`` comes from the hologram messages the emulator also listens to:
+CAN carries an 8-bit sequence number only, so the emulator matches the committed levels'
+CRC-32 to the hologram that had them (0 when none matches, e.g. a hologram it never saw).
+"""
+
+from __future__ import annotations
+
+import sys
+import threading
+import time
+from collections import OrderedDict
+from dataclasses import dataclass, field
+from typing import Any, ClassVar
+
+from common import messages as m
+from common.can import protocol as p
+from common.can.bus import BusConfig, BusLink, open_bus
+from common.can.emulator import ArrayEvent, EmulatorCore, Transmit, levels_checksum
+from common.can.faults import FaultConfig
+from common.can.transfer import LinkError
+from common.can.wiretime import BusTiming
+from common.keys import Topic
+from common.runtime import Service
+
+
+@dataclass(frozen=True)
+class EmulatorConfig:
+    """Options of the FPGA emulator."""
+
+    bus: BusConfig = field(default_factory=BusConfig)
+    faults: FaultConfig = field(default_factory=FaultConfig)
+    brs: bool = True  # FD ACKs use the bit-rate switch (only with rig.can.fd)
+    idle_poll_s: float = 0.05  # longest wait for a frame when nothing is scheduled
+
+    RULES: ClassVar[dict[str, tuple[float, float]]] = {"idle_poll_s": (0.001, 1.0)}
+
+
+class FpgaEmulator(Service):
+    """Emulated FPGA boards on the CAN bus."""
+
+    NAME = "fpga_emulator"
+    CONFIG = EmulatorConfig
+
+    def setup(self) -> None:
+        rig, c = self.rig, self.cfg
+        self.tiling = p.Tiling.from_rig(rig)
+        self.fmt = p.FrameFormat(fd=rig.can.fd, brs=c.brs)
+        timing = BusTiming(rig.can.nominal_bitrate, rig.can.data_bitrate if rig.can.fd else None)
+        self.core = EmulatorCore(self.tiling, timing, self.fmt, c.faults)
+        self.array_pub = self.publisher("fpga", Topic.ARRAY)
+        self._trap_ids: OrderedDict[int, int] = OrderedDict()
+        self._trap_lock = threading.Lock()
+        self.subscribe(self.keys.topic("hologram", Topic.PHASES), m.Hologram, self.on_hologram)
+        self.link: BusLink | None = None
+        self.last_state: dict[str, Any] = {}
+        self.arrivals: dict[int, int] = {}
+        self._spawn(self.serve, "can-emulator")
+
+    def on_hologram(self, holo: m.Hologram) -> None:
+        """Remember which trap id had which levels (for ArrayState.trap_id)."""
+        with self._trap_lock:
+            self._trap_ids[levels_checksum(holo.levels)] = holo.trap_id
+            while len(self._trap_ids) > 256:
+                self._trap_ids.popitem(last=False)
+
+    def _connect(self) -> BusLink | None:
+        rig = self.rig
+        try:
+            bus = open_bus(self.cfg.bus, rig.can.fd, rig.can.nominal_bitrate, rig.can.data_bitrate)
+        except Exception as exc:
+            self.state = "no bus"
+            self.error(f"cannot open CAN bus {self.cfg.bus.interface}:{self.cfg.bus.channel}: "
+                       f"{type(exc).__name__}: {exc}", counter="bus_open_errors")
+            return None
+        self.state = "running"
+        return BusLink(bus, self.cfg.bus)
+
+    def serve(self) -> None:
+        """Receive frames, run the boards at wire time, send their ACKs, publish commits."""
+        while not self.stop_event.is_set():
+            if self.link is None:
+                self.link = self._connect()
+                if self.link is None:
+                    self.stop_event.wait(0.5)
+                    continue
+            nxt = self.core.next_time()
+            now = time.monotonic()
+            wait = self.cfg.idle_poll_s if nxt is None else min(self.cfg.idle_poll_s, nxt - now)
+            try:
+                frame = self.link.recv(max(0.0, wait))
+                now = time.monotonic()
+                if frame is not None:
+                    self.count("frames_rx")
+                    if frame.arbitration_id in (p.ID_BEGIN, p.ID_COMMIT):
+                        self.arrivals[frame.arbitration_id] = time.time_ns()
+                    self.core.receive(frame, now)
+                for out in self.core.advance(now):
+                    if isinstance(out, Transmit):
+                        self.link.send(out.frame)
+                        self.count("acks_tx")
+                    else:
+                        self.publish_state(out)
+            except LinkError as exc:
+                self.error(f"CAN bus failed: {exc}", counter="bus_errors")
+                self.link.close()
+                self.link = None
+
+    def publish_state(self, ev: ArrayEvent) -> None:
+        """ArrayState for the simulator; commit time converted to the wall clock."""
+        commit_ns = time.time_ns() - round((time.monotonic() - ev.t_s) * 1e9)
+        checksum = levels_checksum(ev.levels)
+        with self._trap_lock:
+            trap_id = self._trap_ids.get(checksum, 0)
+        if not ev.consistent:
+            self.error(f"boards disagree after {ev.kind} of seq {ev.seq}", counter="inconsistent")
+        self.array_pub.put(m.ArrayState(trap_id=trap_id, levels=ev.levels, bits=ev.bits,
+                                        enabled=ev.enabled, commit_ns=commit_ns,
+                                        checksum=checksum))
+        self.count("commits" if ev.kind == "commit" else "output_switches")
+        self.last_state = {"kind": ev.kind, "seq": ev.seq, "trap_id": trap_id,
+                           "enabled": ev.enabled, "commit_ns": commit_ns}
+
+    def details(self) -> Any:
+        c = self.core.counters
+        inj = self.core.faults
+        return {
+            "tiling": [self.tiling.boards_x, self.tiling.boards_y],
+            "fd": self.fmt.fd,
+            "wire": {"frames": self.core.clock.frames, "busy_s": self.core.clock.busy_s},
+            "boards": {"rx": c.rx, "malformed": c.malformed, "acks": c.acks, "commits": c.commits},
+            "faults": {"dropped": inj.dropped, "corrupted": inj.corrupted,
+                       "slow": sorted(inj.slow), "dead": sorted(inj.dead)},
+            "last_state": self.last_state,
+            "late_max_s": c.late_max_s,
+            "arrival_ns": {"begin": self.arrivals.get(p.ID_BEGIN, 0),
+                           "commit": self.arrivals.get(p.ID_COMMIT, 0)},
+        }
+
+    def teardown(self) -> None:
+        for t in self._threads:
+            t.join(timeout=2.0)
+        if self.link is not None:
+            self.link.close()
+
+
+if __name__ == "__main__":
+    sys.exit(FpgaEmulator.main())

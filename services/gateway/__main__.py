@@ -1,0 +1,261 @@
+"""``python -m services.gateway``: holograms → CAN → every FPGA board committed.
+
+Subscribes to ``acoustrap/<rig>/hologram/phases`` (``Hologram``), sends each through the
+configured python-can bus with :class:`common.can.transfer.Sender` (BEGIN, chunks, CHECK,
+per-board ACK with CRC-32, COMMIT, per-board confirmation; docs/can-protocol.md) and publishes
+``Applied`` on ``acoustrap/<rig>/gateway/applied`` with the stamps of the start of
+transmission, every board's ACKs and the commit (trace stages ``gateway``, ``can_tx`` and
+``commit``; the timing service takes t_trans from ``commit``).
+
+Latest wins: a hologram that arrives while another is being sent waits in a one-place slot; a
+newer one replaces it (counted ``dropped_stale``). The one being sent is finished and committed
+unless ``sender.abort_superseded`` is set (see :mod:`common.can.transfer`).
+
+Refused (counted ``refused``, never fatal): messages that do not decode, and holograms whose
+shape is not the rig's (ny, nx), whose depth is outside 4..8 bits or whose levels exceed it.
+Bus errors, ENOBUFS and boards that do not answer give a failed ``Applied`` and ``last_error``
+in the status after bounded retries; the gateway keeps serving.
+
+Watchdog: when neither a hologram nor a controller heartbeat arrives for ``watchdog.timeout_s``,
+``action = "hold"`` keeps driving the last hologram (and says so in the status), ``"off"``
+switches every board's outputs off.
+"""
+
+from __future__ import annotations
+
+import sys
+import threading
+import time
+from dataclasses import dataclass, field
+from typing import Any, ClassVar
+
+import numpy as np
+
+from common import messages as m
+from common.can import protocol as p
+from common.can.bus import BusConfig, BusLink, open_bus
+from common.can.transfer import Sender, SenderConfig, TransferResult
+from common.can.wiretime import BusTiming
+from common.keys import Topic
+from common.rig import ConfigError
+from common.runtime import LatestSlot, Service
+
+
+@dataclass(frozen=True)
+class WatchdogConfig:
+    """What to do when the controller falls silent."""
+
+    enabled: bool = True
+    timeout_s: float = 2.0
+    action: str = "hold"  # "hold" the last hologram, or switch the array "off"
+
+    RULES: ClassVar[dict[str, Any]] = {"timeout_s": (0.01, 3600.0), "action": ("hold", "off")}
+
+
+@dataclass(frozen=True)
+class GatewayConfig:
+    """Options of the gateway."""
+
+    bus: BusConfig = field(default_factory=BusConfig)
+    sender: SenderConfig = field(default_factory=SenderConfig)
+    watchdog: WatchdogConfig = field(default_factory=WatchdogConfig)
+    brs: bool = True  # CAN FD frames switch to the data bit rate (only with rig.can.fd)
+
+
+_OFF = object()  # slot item: the watchdog asks to switch the outputs off
+
+
+class Gateway(Service):
+    """Hologram → CAN gateway."""
+
+    NAME = "gateway"
+    CONFIG = GatewayConfig
+    TICK_S = 0.05
+
+    def setup(self) -> None:
+        rig = self.rig
+        self.tiling = p.Tiling.from_rig(rig)
+        self.fmt = p.FrameFormat(fd=rig.can.fd, brs=self.cfg.brs)
+        self.timing = BusTiming(rig.can.nominal_bitrate,
+                                rig.can.data_bitrate if rig.can.fd else None)
+        try:
+            p.Layout(self.tiling, p.MAX_BITS, rig.can.fd)
+        except ValueError as exc:
+            raise ConfigError(f"rig can/array: {exc}") from exc
+        self.link: BusLink | None = None
+        self.sender: Sender | None = None
+        self.applied_pub = self.publisher("gateway", Topic.APPLIED)
+        self.slot = LatestSlot(on_drop=lambda: self.count("dropped_stale.phases"))
+        self._slots.append(self.slot)
+        self._arrivals = 0
+        self._arrival_lock = threading.Lock()
+        self.last_activity = time.monotonic()
+        self.watchdog_tripped = False
+        self.watchdog_armed = False  # armed by the first hologram or heartbeat
+        self.committed_any = False
+        self.last_result: dict[str, Any] = {}
+        self.subscribe(self.keys.topic("hologram", Topic.PHASES), m.Hologram, self.on_hologram)
+        self.subscribe(self.keys.topic("controller", Topic.HEARTBEAT), m.Heartbeat,
+                       self.on_heartbeat)
+        self._spawn(self.worker, "can-sender")
+
+    # -- inputs -------------------------------------------------------------------------------
+    def check_hologram(self, holo: m.Hologram) -> str | None:
+        """Why ``holo`` cannot be sent, or None."""
+        shape = (self.tiling.ny, self.tiling.nx)
+        if holo.levels.shape != shape:
+            return f"field 'levels' shape = {holo.levels.shape}: expected {shape}"
+        if not p.MIN_BITS <= holo.bits <= p.MAX_BITS:
+            return f"field 'bits' = {holo.bits}: the boards take {p.MIN_BITS}..{p.MAX_BITS}"
+        top = int(holo.levels.max()) if holo.levels.size else 0
+        if top >= 1 << holo.bits:
+            return f"field 'levels' max = {top}: does not fit bits = {holo.bits}"
+        return None
+
+    def on_hologram(self, holo: m.Hologram) -> None:
+        why = self.check_hologram(holo)
+        if why is not None:
+            self.error(f"refused hologram trap {holo.trap_id}: {why}", counter="refused")
+            return
+        self._activity()
+        self.count("holograms")
+        rx_ns = time.time_ns()
+        with self._arrival_lock:
+            self._arrivals += 1
+        self.slot.put((holo, rx_ns))
+
+    def on_heartbeat(self, beat: m.Heartbeat) -> None:
+        self._activity()
+        self.count("heartbeats")
+
+    def _activity(self) -> None:
+        self.last_activity = time.monotonic()
+        self.watchdog_tripped = False
+        self.watchdog_armed = True
+
+    def tick(self) -> None:
+        """The watchdog."""
+        wd = self.cfg.watchdog
+        if not wd.enabled or not self.watchdog_armed or self.watchdog_tripped:
+            return
+        silent = time.monotonic() - self.last_activity
+        if silent < wd.timeout_s:
+            return
+        self.watchdog_tripped = True
+        self.count("watchdog_trips")
+        self.error(f"watchdog: no hologram or controller heartbeat for {silent:.2f} s: "
+                   f"{'holding the last hologram' if wd.action == 'hold' else 'array off'}",
+                   counter="watchdog")
+        if wd.action == "off" and self.committed_any:
+            self.slot.put(_OFF)
+
+    # -- the sender thread ---------------------------------------------------------------------
+    def _connect(self) -> bool:
+        rig = self.rig
+        try:
+            bus = open_bus(self.cfg.bus, rig.can.fd, rig.can.nominal_bitrate, rig.can.data_bitrate)
+        except Exception as exc:
+            self.state = "no bus"
+            self.error(f"cannot open CAN bus {self.cfg.bus.interface}:{self.cfg.bus.channel}: "
+                       f"{type(exc).__name__}: {exc}", counter="bus_open_errors")
+            return False
+        self.link = BusLink(bus, self.cfg.bus)
+        self.sender = Sender(self.link, self.tiling, self.fmt, self.timing, self.cfg.sender)
+        self.state = "running"
+        return True
+
+    def worker(self) -> None:
+        while not self.stop_event.is_set():
+            if self.sender is None and not self._connect():
+                self.stop_event.wait(0.5)
+                continue
+            ok, item = self.slot.take(timeout=0.2)
+            if not ok:
+                continue
+            if item is _OFF:
+                self.switch_off()
+            else:
+                self.send(*item)
+
+    def _superseded_check(self) -> Any:
+        with self._arrival_lock:
+            mark = self._arrivals
+
+        def superseded() -> bool:
+            return self._arrivals != mark
+
+        return superseded
+
+    def send(self, holo: m.Hologram, rx_ns: int) -> None:
+        """Send one hologram and publish what happened."""
+        assert self.sender is not None
+        superseded = self._superseded_check()
+        if holo.enabled:
+            res = self.sender.apply(np.asarray(holo.levels), holo.bits, True, superseded)
+        else:
+            res = self.sender.set_output(False)
+        self.report(res, holo, rx_ns)
+
+    def switch_off(self) -> None:
+        assert self.sender is not None
+        res = self.sender.set_output(False)
+        self.report(res, None, time.time_ns())
+
+    def report(self, res: TransferResult, holo: m.Hologram | None, rx_ns: int) -> None:
+        """Publish ``Applied`` (stamps on the wall clock) and update counters and status."""
+        offset = time.time_ns() - time.monotonic_ns()
+        wall = {k: v + offset for k, v in res.commit_acks_ns.items()}
+        acks = {f"commit/{b}": t for b, t in sorted(wall.items())}
+        acks.update({f"buffer/{b}": t + offset for b, t in sorted(res.buffer_acks_ns.items())})
+        t_start = res.t_start_ns + offset
+        t_commit = res.t_commit_ns + offset if res.ok else 0
+        trace = holo.trace if holo is not None else None
+        if trace is not None:
+            trace = trace.stamped("gateway", rx_ns).stamped("can_tx", t_start)
+            if res.ok:
+                trace = trace.stamped("commit", t_commit)
+        if res.ok:
+            self.count("applied")
+            self.committed_any = self.committed_any or res.enabled
+        elif res.superseded:
+            self.count("superseded")
+        else:
+            self.error(res.error, counter="transfer_failed")
+        if self.link is not None:
+            with self._lock:
+                self.counters["send_retries"] = self.link.send_retries_used
+                self.counters["error_frames"] = self.link.error_frames
+        self.applied_pub.put(m.Applied(
+            trap_id=holo.trap_id if holo is not None else 0, ok=res.ok, enabled=res.enabled,
+            t_tx_start_ns=t_start, t_commit_ns=t_commit, board_acks_ns=acks, frames=res.frames,
+            payload_bytes=res.payload_bytes, retries=res.retries, error=res.error, trace=trace,
+        ))
+        self.last_result = {
+            "trap_id": holo.trap_id if holo is not None else 0, "ok": res.ok, "seq": res.seq,
+            "frames": res.frames, "retries": res.retries, "error": res.error,
+            "rx_to_commit_s": (t_commit - rx_ns) * 1e-9 if res.ok else None,
+        }
+
+    def details(self) -> Any:
+        s = self.sender
+        return {
+            "tiling": [self.tiling.boards_x, self.tiling.boards_y],
+            "fd": self.fmt.fd,
+            "bitrates": [self.timing.nominal_bitrate, self.timing.data_bitrate],
+            "bus": f"{self.cfg.bus.interface}:{self.cfg.bus.channel}",
+            "watchdog": {"action": self.cfg.watchdog.action, "tripped": self.watchdog_tripped,
+                         "silent_s": time.monotonic() - self.last_activity},
+            "sender": None if s is None else {"frames": s.frames_sent, "bad_frames": s.bad_frames,
+                                              "stray_frames": s.stray_frames, "seq": s.seq},
+            "last": self.last_result,
+        }
+
+    def teardown(self) -> None:
+        for t in self._threads:
+            t.join(timeout=3.0)
+        if self.link is not None:
+            self.link.close()
+
+
+if __name__ == "__main__":
+    sys.exit(Gateway.main())
