@@ -96,7 +96,8 @@ class BackgroundModel:
     ) -> BackgroundModel:
         """Estimate the illumination of one frame that may contain dark objects up to
         ``object_px`` across: grey closing (max then min filter) at 1/4 resolution with a
-        kernel 1.5 × the object, smoothed and scaled back up. Accurate to a few tenths of
+        kernel 1.5 × the object, smoothed, rescaled to remove the max filter's bias on noise
+        (median ratio frame / estimate = 1) and scaled back up. Accurate to a few tenths of
         a percent for smooth illumination; a model from empty frames is better."""
         f = np.asarray(frame)
         h, w = f.shape
@@ -105,6 +106,9 @@ class BackgroundModel:
         kernel = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (k, k))
         closed = cv2.morphologyEx(small, cv2.MORPH_CLOSE, kernel)
         closed = cv2.GaussianBlur(closed, (0, 0), k / 2.0)
+        # the max filter rides on the noise peaks: rescale so that the typical pixel of the
+        # frame (objects are few) sits at ratio 1
+        closed *= np.float32(np.median(small[::4, ::4] / closed[::4, ::4]))
         img = cv2.resize(closed, (w, h), interpolation=cv2.INTER_LINEAR)
         return cls(img, robust_noise_dn(f), coarse_step)
 

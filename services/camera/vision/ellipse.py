@@ -85,6 +85,8 @@ def fit_ellipse_ransac(
     if not (math.isfinite(u) and math.isfinite(v) and ax1 > 0 and ax2 > 0):
         return None
     major, minor = max(ax1, ax2), min(ax1, ax2)
+    if minor < 1.0:
+        return None  # degenerate (points on a line)
     angle = math.radians(angle_deg) + (math.pi / 2 if ax2 > ax1 else 0.0)
     return EllipseFit(
         u=float(u),

@@ -137,6 +137,17 @@ class FastDetector:
         if not good:
             return Feature.miss(roi, TRACK, "no track-consistent candidate in the region")
         best = min(good, key=lambda c: math.hypot(c.u - up, c.v - vp))
+        reach = 0.75 * best.diameter_px + 6.0
+        u0, v0, u1, v1 = roi
+        if not (u0 <= best.u - reach and best.u + reach < u1 and v0 <= best.v - reach
+                and best.v + reach < v1):
+            # the shadow touches the region's edge (a poor prediction): measure it again in
+            # a region centred on it, so that no part of it is cut off
+            box = _clip_box(frame.shape, best.u - 2 * reach, best.v - 2 * reach,
+                            best.u + 2 * reach, best.v + 2 * reach)
+            again = self._candidates_in(frame, bg, box) if box is not None else []
+            if again:
+                best = min(again, key=lambda c: math.hypot(c.u - best.u, c.v - best.v))
         return _feature(best, roi, TRACK)
 
     def _acquire(self, frame: np.ndarray, bg: BackgroundModel) -> Feature:
