@@ -11,10 +11,12 @@ H (M, N) the propagator from elements to the M target points (:func:`transfer_ma
 4. backward: q' = Hᴴ t; project q' onto the null space of the null points' rows,
    q' ← q' − H_nᴴ (H_n H_nᴴ)⁻¹ H_n q', so the nulls are exact before the phase-only step;
 5. phase-only constraint q = A e^{i arg q'}; repeat from 2 until the iteration count or the
-   time budget is spent.
+   time budget is spent;
+6. the phase-only step spoils the nulls, so they are polished at the end by alternating
+   projections between {H_n q = 0} and {|q_i| = A} (a few tens of cheap steps, until the
+   nulls are below 1 % of the mean focus or 1.5 × the time budget is spent).
 
-The projection keeps the nulls only approximately after the phase-only step; the returned
-:class:`SolveInfo` says how deep they are.
+The returned :class:`SolveInfo` says how deep the nulls are.
 """
 
 from __future__ import annotations
@@ -27,6 +29,8 @@ import numpy as np
 
 from common.acoustics.field import transfer_matrix
 from common.acoustics.geometry import ArrayGeometry
+
+_POLISH_STEPS = 30
 
 
 @dataclass(frozen=True)
@@ -84,38 +88,52 @@ def iterative_backpropagation(
         raise ValueError(f"time_budget_s = {time_budget_s!r}: must be > 0")
 
     h = transfer_matrix(geom, foci)
-    hh = h.conj().T
-    if nulls.shape[0]:
-        hn = transfer_matrix(geom, nulls)
-        # Projector onto the null space of H_n, applied as q − B (H_n q), B = H_nᴴ (H_n H_nᴴ)⁻¹.
-        b = hn.conj().T @ np.linalg.inv(hn @ hn.conj().T)
-    else:
-        hn = np.zeros((0, geom.n_elements), dtype=complex)
-        b = np.zeros((geom.n_elements, 0), dtype=complex)
+    hh = np.ascontiguousarray(h.conj().T)
+    n_null = nulls.shape[0]
+    hn = transfer_matrix(geom, nulls) if n_null else np.zeros((0, geom.n_elements), complex)
+    # B = H_nᴴ (H_n H_nᴴ)⁻¹: q − B (H_n q) is the nearest point with zero pressure at the nulls.
+    b = (
+        np.ascontiguousarray(hn.conj().T @ np.linalg.inv(hn @ hn.conj().T))
+        if n_null
+        else np.zeros((geom.n_elements, 0), complex)
+    )
 
-    def phase_only(v: np.ndarray) -> np.ndarray:
-        if nulls.shape[0]:
-            v = v - b @ (hn @ v)
-        return np.exp(1j * np.angle(v))
+    # Small matrix-vector products by einsum: no BLAS threads competing for the 2 cores.
+    def fwd(mat: np.ndarray, v: np.ndarray) -> np.ndarray:
+        return np.einsum("mn,n->m", mat, v)
 
-    q = phase_only(hh @ amp.astype(complex))
+    def project_nulls(v: np.ndarray) -> np.ndarray:
+        return v - np.einsum("nz,z->n", b, fwd(hn, v)) if n_null else v
+
+    def unit(v: np.ndarray) -> np.ndarray:
+        return v / (np.abs(v) + 1e-300)
+
+    q = unit(project_nulls(np.einsum("nm,m->n", hh, amp.astype(complex))))
     weights = np.ones_like(amp)
     done = 0
     while done < iterations:
-        p = h @ q
+        p = fwd(h, q)
         mag = np.abs(p) + 1e-300
         rel = mag / amp
         weights = weights * (np.mean(rel) / rel)
-        q = phase_only(hh @ (weights * amp * p / mag))
+        q = unit(project_nulls(np.einsum("nm,m->n", hh, weights * amp * p / mag)))
         done += 1
         if time.perf_counter() - t0 >= time_budget_s:
+            break
+    # Polish the nulls by alternating projections between {H_n q = 0} and {|q_i| = 1}
+    # (each step costs ~N·Z; stops at 1 % of the mean focus or at the time budget).
+    for _ in range(_POLISH_STEPS if n_null else 0):
+        if np.max(np.abs(fwd(hn, q))) <= 0.01 * np.mean(np.abs(fwd(h, q))):
+            break
+        q = unit(project_nulls(q))
+        if time.perf_counter() - t0 >= 1.5 * time_budget_s:
             break
     phases = np.mod(np.angle(q), 2.0 * math.pi)
     a = geom.source_pa_m
     info = SolveInfo(
         iterations=done,
         elapsed_s=time.perf_counter() - t0,
-        focus_pa=np.abs(h @ q) * a,
-        null_pa=np.abs(hn @ q) * a,
+        focus_pa=np.abs(fwd(h, q)) * a,
+        null_pa=np.abs(fwd(hn, q)) * a,
     )
     return phases, info

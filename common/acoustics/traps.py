@@ -8,8 +8,10 @@ Kinds (``TRAP_KINDS``) and their parameters (all optional; unknown ones are refu
   P ± (D/2) e_x, P ± (D/2) e_y, P ± (D/2) e_z; the array split into 2 × 3 blocks, element
   (ix, iy) serving vertex g = (ix mod 2) + 2 (iy mod 3) in that order (+x, −x, +y, −y, +z, −z)
   with φ_i = (k |c_i − V_g| + δ_g) mod 2π. The group phase offsets δ_g and the diameter D are
-  the tuned defaults of :mod:`common.acoustics.octahedron_tuning` (stored in
-  ``octahedron_tuned.json``). Params: ``diameter_m``, ``offsets_rad`` (6 numbers).
+  the defaults tuned offline for PS by :mod:`common.acoustics.octahedron_tuning`, stored as a
+  small depth table in ``octahedron_tuned.json`` and interpolated in z at run time (the paper's
+  zero offsets are a lateral saddle for PS in the Gor'kov model). Params: ``diameter_m``,
+  ``offsets_rad`` (6 numbers) override the table.
 - ``octahedron-paper``: the paper's plain version, D = 2.4 mm, all δ_g = 0. Param: ``diameter_m``.
 - ``vortex``: focus plus a helical phase ``charge`` · atan2(y_i − P_y, x_i − P_x)
   (topological charge 1 by default). Param: ``charge`` (non-zero integer).
@@ -60,14 +62,29 @@ class TrapError(ValueError):
 
 
 @lru_cache(maxsize=1)
-def tuned_octahedron() -> tuple[float, tuple[float, ...]]:
-    """(diameter_m, offsets_rad[6]) of the tuned octahedral trap, from ``octahedron_tuned.json``."""
+def _tuned_table() -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(depth_m (T,), diameter_m (T,), offsets_rad (T, 6) unwrapped along depth) from JSON."""
     data = json.loads(TUNED_FILE.read_text(encoding="utf-8"))
-    diameter = float(data["diameter_m"])
-    offsets = tuple(float(v) for v in data["offsets_rad"])
-    if len(offsets) != 6:
-        raise TrapError(f"{TUNED_FILE}: field 'offsets_rad' has {len(offsets)} values, need 6")
-    return diameter, offsets
+    depth = np.asarray(data["depth_m"], dtype=float)
+    diameter = np.asarray(data["diameter_m"], dtype=float)
+    offsets = np.asarray(data["offsets_rad"], dtype=float)
+    if depth.ndim != 1 or diameter.shape != depth.shape or offsets.shape != (depth.size, 6):
+        raise TrapError(
+            f"{TUNED_FILE}: fields 'depth_m', 'diameter_m', 'offsets_rad' disagree in shape "
+            f"({depth.shape}, {diameter.shape}, {offsets.shape})"
+        )
+    if depth.size > 1 and np.any(np.diff(depth) <= 0):
+        raise TrapError(f"{TUNED_FILE}: field 'depth_m' = {depth.tolist()}: must increase")
+    return depth, diameter, np.unwrap(offsets, axis=0)
+
+
+def tuned_octahedron(z_m: float) -> tuple[float, np.ndarray]:
+    """(diameter_m, offsets_rad (6,)) of the tuned octahedral trap at depth ``z_m``: linear
+    interpolation in z of the table in ``octahedron_tuned.json`` (clamped at its ends)."""
+    depth, diameter, offsets = _tuned_table()
+    d = float(np.interp(z_m, depth, diameter))
+    off = np.array([np.interp(z_m, depth, offsets[:, g]) for g in range(6)])
+    return d, off
 
 
 def check_position(position_m: np.ndarray | list[float] | tuple[float, ...]) -> np.ndarray:
@@ -133,7 +150,7 @@ def octahedron_phases(
     geom: ArrayGeometry,
     position_m: np.ndarray,
     diameter_m: float,
-    offsets_rad: np.ndarray | tuple[float, ...],
+    offsets_rad: np.ndarray | tuple[float, ...] | list[float],
 ) -> np.ndarray:
     """Spatially multiplexed octahedral trap: φ_i = (k |c_i − V_g(i)| + δ_g(i)) mod 2π (Eq. 3
     per group plus the group's phase offset)."""
@@ -166,7 +183,7 @@ def synthesize(
         return focus_phases(geom, pos)
     if kind in ("octahedron", "octahedron-paper"):
         if kind == "octahedron":
-            diameter, offsets = tuned_octahedron()
+            diameter, offsets = tuned_octahedron(float(pos[2]))
         else:
             diameter, offsets = PAPER_OCTAHEDRON_DIAMETER_M, (0.0,) * 6
         if "diameter_m" in prm:

@@ -1,0 +1,1 @@
+"""The hologram service: trap commands in, quantised phase-only holograms out."""

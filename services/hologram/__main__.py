@@ -1,0 +1,71 @@
+"""``python -m services.hologram``: trap commands → phase-only holograms for the array.
+
+- subscribes to ``acoustrap/<rig>/controller/trap`` (``TrapCommand``), latest wins: a command
+  that arrives while the previous one is being synthesised replaces any not yet started;
+- publishes ``acoustrap/<rig>/hologram/phases`` (``Hologram``: levels[iy, ix] quantised to
+  ``bits``, enable flag, trap id, the command's trace with a ``hologram`` stamp added);
+- a command outside ``rig.workspace`` or with bad parameters is refused: counted
+  (``refused``), logged, shown as ``last_error`` in the status, and nothing is published;
+- ``off`` publishes a hologram with the array disabled.
+"""
+
+from __future__ import annotations
+
+import sys
+from dataclasses import dataclass
+from typing import Any, ClassVar
+
+from common import messages as m
+from common.keys import Topic
+from common.runtime import Service
+from services.hologram.core import CommandRefusedError, HologramBuilder
+
+
+@dataclass(frozen=True)
+class HologramConfig:
+    """Options of the hologram service."""
+
+    bits: int = 0  # phase depth of the published levels; 0: the rig's array.phase_bits
+
+    RULES: ClassVar[dict[str, tuple[float, float]]] = {"bits": (0, 16)}
+
+
+class HologramService(Service):
+    """Trap command → hologram."""
+
+    NAME = "hologram"
+    CONFIG = HologramConfig
+
+    def setup(self) -> None:
+        self.builder = HologramBuilder(self.rig, self.cfg.bits or None)
+        self.last: dict[str, Any] = {}
+        self.synth_ms_max = 0.0
+        self.pub = self.publisher("hologram", Topic.PHASES)
+        self.subscribe(
+            self.keys.topic("controller", Topic.TRAP), m.TrapCommand, self.on_command, latest=True
+        )
+
+    def on_command(self, cmd: m.TrapCommand) -> None:
+        try:
+            holo = self.builder.build(cmd)
+        except CommandRefusedError as exc:
+            self.error(f"refused trap command: {exc}", counter="refused")
+            return
+        self.pub.put(holo)
+        synth_ms = self.builder.last_synth_s * 1e3
+        self.synth_ms_max = max(self.synth_ms_max, synth_ms)
+        self.count(f"holograms.{cmd.kind}")
+        self.last = {
+            "trap_id": cmd.trap_id,
+            "kind": cmd.kind,
+            "position_m": [float(v) for v in cmd.position_m],
+            "enabled": holo.enabled,
+            "synth_ms": synth_ms,
+        }
+
+    def details(self) -> Any:
+        return {"bits": self.builder.bits, "last": self.last, "synth_ms_max": self.synth_ms_max}
+
+
+if __name__ == "__main__":
+    sys.exit(HologramService.main())

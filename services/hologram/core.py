@@ -1,0 +1,106 @@
+"""Trap command → hologram, without any transport (the service wraps this; tests use it).
+
+A command is checked before anything is synthesised: the position must lie inside
+``rig.workspace`` (except for ``off``, which switches the array off wherever it is) and the
+parameters must be valid for the kind. Trap commands travel with ``params`` as a map of
+numbers (``TrapCommand.params``), so non-numeric parameters arrive encoded as numbers and are
+translated here: twin ``axis`` 0 → "x", 1 → "y"; vortex ``charge`` and ib ``iterations`` must
+be whole numbers. A refused command raises :class:`CommandRefusedError` with a message naming the
+field and the value; nothing is published for it.
+"""
+
+from __future__ import annotations
+
+import time
+from typing import Any
+
+import numpy as np
+
+from common import messages as m
+from common.acoustics import ArrayGeometry, TrapError, quantise, synthesize
+from common.rig import RigConfig
+
+STAGE = "hologram"  # the stamp this service adds to the trace (the timing service reads it)
+
+
+class CommandRefusedError(ValueError):
+    """The command cannot be turned into a hologram; the message says which field and why."""
+
+
+def _whole(kind: str, name: str, value: float) -> int:
+    if not float(value).is_integer():
+        raise CommandRefusedError(
+            f"trap '{kind}': parameter '{name}' = {value!r}: must be a whole number"
+        )
+    return int(value)
+
+
+def params_from_message(kind: str, params: dict[str, float]) -> dict[str, Any]:
+    """Translate the numeric map of a TrapCommand into :func:`synthesize` parameters."""
+    out: dict[str, Any] = dict(params)
+    if kind == "twin" and "axis" in out:
+        axis = out["axis"]
+        if axis not in (0, 1):
+            raise CommandRefusedError(f"trap 'twin': parameter 'axis' = {axis!r}: 0 (x) or 1 (y)")
+        out["axis"] = "x" if axis == 0 else "y"
+    if kind == "vortex" and "charge" in out:
+        out["charge"] = _whole(kind, "charge", out["charge"])
+    if kind == "ib" and "iterations" in out:
+        out["iterations"] = _whole(kind, "iterations", out["iterations"])
+    return out
+
+
+class HologramBuilder:
+    """Builds :class:`messages.Hologram` from :class:`messages.TrapCommand` for one rig."""
+
+    def __init__(self, rig: RigConfig, bits: int | None = None) -> None:
+        self.rig = rig
+        self.geom = ArrayGeometry.from_rig(rig)
+        self.bits = rig.array.phase_bits if bits is None else int(bits)
+        if not 1 <= self.bits <= 16:
+            raise ValueError(f"bits = {bits!r}: must lie in [1, 16]")
+        self.last_synth_s = 0.0
+
+    def check(self, cmd: m.TrapCommand) -> dict[str, Any]:
+        """Refuse a command outside the workspace or with bad parameters; returns the params."""
+        pos = np.asarray(cmd.position_m, dtype=float)
+        if cmd.kind == "off":
+            if cmd.params:
+                raise CommandRefusedError(
+                    f"trap 'off': parameter '{sorted(cmd.params)[0]}': 'off' takes no parameters"
+                )
+            return {}
+        if not self.rig.in_workspace(pos.tolist()):
+            lo, hi = self.rig.workspace.min_m, self.rig.workspace.max_m
+            raise CommandRefusedError(
+                f"trap {cmd.trap_id} '{cmd.kind}': field 'position_m' = "
+                f"{[round(v, 6) for v in pos.tolist()]} m: outside the workspace "
+                f"{list(lo)}..{list(hi)}"
+            )
+        return params_from_message(cmd.kind, dict(cmd.params))
+
+    def build(self, cmd: m.TrapCommand) -> m.Hologram:
+        """The hologram for ``cmd`` (levels[iy, ix], ``bits`` deep); raises CommandRefusedError."""
+        params = self.check(cmd)
+        t0 = time.perf_counter()
+        if cmd.kind == "off":
+            levels = np.zeros((self.geom.ny, self.geom.nx), dtype=np.uint16)
+            enabled = False
+        else:
+            try:
+                phases = synthesize(cmd.kind, self.geom, cmd.position_m, params)
+            except TrapError as exc:
+                raise CommandRefusedError(f"trap {cmd.trap_id}: {exc}") from exc
+            levels = self.geom.as_grid(quantise(phases, self.bits)).copy()
+            enabled = True
+        self.last_synth_s = time.perf_counter() - t0
+        trace = cmd.trace.stamped(STAGE) if cmd.trace is not None else None
+        return m.Hologram(
+            trap_id=cmd.trap_id,
+            kind=cmd.kind,
+            position_m=np.asarray(cmd.position_m, dtype=float),
+            levels=levels,
+            bits=self.bits,
+            enabled=enabled,
+            trace=trace,
+        )

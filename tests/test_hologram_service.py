@@ -1,0 +1,103 @@
+"""Hologram service: command → hologram (in-process) and the real process behind a router."""
+
+from __future__ import annotations
+
+import math
+import queue
+import signal
+
+import numpy as np
+import pytest
+
+from common import messages as m
+from common.acoustics import ArrayGeometry, dequantise, synthesize
+from common.keys import Topic
+from common.rig import load_rig
+from services.hologram.core import CommandRefusedError, HologramBuilder
+from tests.harness import RigProcesses, get_queue, wait_for
+
+RIG = load_rig()
+CENTRE = np.array([0.023, 0.025, 0.0375])
+
+
+def command(trap_id: int, kind: str, pos: np.ndarray = CENTRE, **params: float) -> m.TrapCommand:
+    return m.TrapCommand(
+        trap_id=trap_id,
+        kind=kind,
+        position_m=np.asarray(pos, dtype=float),
+        params=params,
+        trace=m.Trace(trigger_id=trap_id, capture_ns=1_000).stamped("controller"),
+    )
+
+
+KINDS = ["focus", "octahedron", "octahedron-paper", "vortex", "twin", "ib"]
+
+
+@pytest.mark.parametrize("kind", KINDS)
+def test_builder_quantises_the_synthesised_phases(kind: str) -> None:
+    builder = HologramBuilder(RIG)
+    holo = builder.build(command(7, kind))
+    assert holo.enabled and holo.bits == RIG.array.phase_bits and holo.trap_id == 7
+    assert holo.levels.shape == (RIG.array.ny, RIG.array.nx) and holo.levels.dtype == np.uint16
+    assert [s.stage for s in holo.trace.stamps] == ["controller", "hologram"]
+    if kind != "ib":  # ib is iterative with a time budget: not bit-exact run to run
+        expected = synthesize(kind, ArrayGeometry.from_rig(RIG), CENTRE)
+        err = np.angle(np.exp(1j * (dequantise(holo.levels.ravel(), holo.bits) - expected)))
+        assert np.max(np.abs(err)) <= math.pi / 2**holo.bits + 1e-9
+
+
+def test_builder_off_and_refusals() -> None:
+    builder = HologramBuilder(RIG, bits=6)
+    off = builder.build(command(3, "off", np.array([0.0, 0.0, 0.0])))
+    assert not off.enabled and off.bits == 6 and not off.levels.any()
+    with pytest.raises(CommandRefusedError, match=r"field 'position_m' = \[0.023, 0.025, 0.06\]"):
+        builder.build(command(4, "focus", np.array([0.023, 0.025, 0.060])))
+    with pytest.raises(CommandRefusedError, match="unknown parameter 'bogus'"):
+        builder.build(command(5, "focus", bogus=1.0))
+    with pytest.raises(CommandRefusedError, match=r"'axis' = 2\.0"):
+        builder.build(command(6, "twin", axis=2.0))
+    with pytest.raises(CommandRefusedError, match=r"'charge' = 1\.5"):
+        builder.build(command(7, "vortex", charge=1.5))
+    with pytest.raises(CommandRefusedError, match=r"'diameter_m' = 0\.5"):
+        builder.build(command(8, "octahedron", diameter_m=0.5))
+    twin_y = builder.build(command(9, "twin", axis=1.0))
+    assert twin_y.enabled
+
+
+@pytest.mark.integration
+def test_service_publishes_refuses_and_keeps_running() -> None:
+    with RigProcesses() as rig:
+        k = rig.keys
+        holos = rig.subscribe(k.topic("hologram", Topic.PHASES), m.Hologram)
+        proc = rig.start("hologram")
+        cmd_key = k.topic("controller", Topic.TRAP)
+        rig.wait_subscribers(cmd_key)
+
+        rig.put(cmd_key, command(1, "focus"))
+        h = get_queue(holos, 10.0, "hologram for trap 1")
+        assert h.trap_id == 1 and h.enabled and h.levels.shape == (50, 50)
+        assert h.trace.stamp_of("hologram") is not None
+
+        # Outside the workspace and bad parameters: refused, counted, nothing published.
+        # (one at a time: latest wins, a second command sent at once may replace the first)
+        rig.put(cmd_key, command(2, "octahedron", np.array([0.001, 0.025, 0.040])))
+        wait_for(lambda: rig.status("hologram").counters.get("refused", 0) >= 1, what="refusal")
+        rig.put(cmd_key, command(3, "vortex", charge=0.5))
+        st = wait_for(
+            lambda: (s := rig.status("hologram")).counters.get("refused", 0) >= 2 and s,
+            what="2 refused commands in status",
+        )
+        assert "charge" in st.last_error
+        with pytest.raises(queue.Empty):
+            holos.get(timeout=0.5)
+        assert "position_m" in proc.log() and "outside the workspace" in proc.log()
+
+        # Still running: the next good command is served; off disables the array.
+        rig.put(cmd_key, command(4, "octahedron"))
+        assert get_queue(holos, 10.0, "hologram for trap 4").trap_id == 4
+        rig.put(cmd_key, command(5, "off", np.zeros(3)))
+        h = get_queue(holos, 10.0, "off hologram")
+        assert h.trap_id == 5 and not h.enabled
+        st = rig.status("hologram")
+        assert st.state == "running" and st.details["last"]["trap_id"] == 5
+        assert proc.stop(signal.SIGTERM) == 0
