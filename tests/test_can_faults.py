@@ -1,0 +1,140 @@
+"""Under every injected fault no partial or corrupted hologram is ever committed.
+
+Property test over random fault patterns on the in-process protocol objects (sender → simulated
+wire with faults → emulated boards); the multi-process case is in test_can_services.py.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+
+from common.can import protocol as p
+from common.can.emulator import EmulatorCore
+from common.can.faults import FaultConfig
+from common.can.simbus import SimulatedLink
+from common.can.transfer import Sender, SenderConfig
+from common.can.wiretime import BusTiming
+
+TIMING = BusTiming(500_000, 2_000_000)
+TILING = p.Tiling(20, 12, 2, 2)  # small array: many transfers per second of test time
+
+
+def rig(faults: FaultConfig, fd: bool = False, **sender: object):
+    fmt = p.FrameFormat(fd=fd)
+    core = EmulatorCore(TILING, TIMING, fmt, faults)
+    link = SimulatedLink(core)
+    return core, link, Sender(link, TILING, fmt, TIMING, SenderConfig(**sender))
+
+
+faults_strategy = st.builds(
+    FaultConfig,
+    drop_rate=st.sampled_from([0.0, 0.01, 0.05, 0.2]),
+    corrupt_rate=st.sampled_from([0.0, 0.01, 0.05, 0.2]),
+    slow_boards=st.sampled_from(["", "1", "0,3"]),
+    slow_delay_s=st.sampled_from([0.0, 0.005, 0.05]),
+    dead_boards=st.sampled_from(["", "", "", "2"]),
+    seed=st.integers(0, 2**31),
+)
+
+
+@settings(max_examples=120, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(faults=faults_strategy, fd=st.booleans(), bits=st.lists(st.integers(4, 8), min_size=1,
+       max_size=4), seed=st.integers(0, 2**31))
+def test_no_partial_or_corrupted_commit(faults: FaultConfig, fd: bool, bits: list[int],
+                                        seed: int) -> None:
+    core, link, sender = rig(faults, fd=fd, max_retries=3)
+    rng = np.random.default_rng(seed)
+    sent: dict[int, np.ndarray] = {}
+    results = []
+    for b in bits:
+        levels = rng.integers(0, 1 << b, (TILING.ny, TILING.nx)).astype(np.uint16)
+        res = sender.apply(levels, b)
+        sent[res.seq] = levels
+        results.append((res, levels))
+    link.settle()
+    commits = [e for e in link.events if e.kind == "commit"]
+    for ev in commits:
+        # every state the boards ever switched to is one whole hologram that was sent, all
+        # boards on the same sequence number and output state
+        assert ev.consistent
+        assert ev.seq in sent
+        assert np.array_equal(ev.levels, sent[ev.seq])
+    if faults.dead_boards:
+        assert not commits
+        assert all(not r.ok and "board 2: no ACK" in r.error for r, _ in results)
+    for res, levels in results:
+        if res.ok:  # a confirmed commit is what the boards drive right after it
+            assert any(ev.seq == res.seq and np.array_equal(ev.levels, levels) for ev in commits)
+
+
+def test_clean_bus_commits_every_hologram_without_retries() -> None:
+    core, link, sender = rig(FaultConfig())
+    for bits in (8, 4, 6):
+        levels = np.full((TILING.ny, TILING.nx), (1 << bits) - 1, np.uint16)
+        res = sender.apply(levels, bits)
+        assert res.ok and res.retries == 0
+        assert np.array_equal(core.levels(), levels)
+        assert sorted(res.commit_acks_ns) == [0, 1, 2, 3]
+
+
+def test_dead_board_gives_a_clear_error_and_the_array_keeps_the_old_hologram() -> None:
+    core, link, sender = rig(FaultConfig(), max_retries=2)
+    first = np.full((TILING.ny, TILING.nx), 7, np.uint16)
+    assert sender.apply(first, 8).ok
+    core.live = [b for b in core.boards if b.index != 1]  # board 1 dies now
+    res = sender.apply(np.zeros_like(first), 8)
+    assert not res.ok and res.retries == 2
+    assert "after 2 retries" in res.error and "board 1: no ACK" in res.error
+    assert all(np.array_equal(b.front_levels(), first[b.tile.y0:b.tile.y1, b.tile.x0:b.tile.x1])
+               for b in core.boards)
+
+
+def test_slow_board_within_margin_needs_no_retry_beyond_it_is_retried() -> None:
+    _, _, sender = rig(FaultConfig(slow_boards="3", slow_delay_s=0.005), ack_margin_s=0.02)
+    levels = np.ones((TILING.ny, TILING.nx), np.uint16)
+    res = sender.apply(levels, 8)
+    assert res.ok and res.retries == 0
+    _, _, sender = rig(FaultConfig(slow_boards="3", slow_delay_s=0.03), ack_margin_s=0.02)
+    res = sender.apply(levels, 8)
+    assert res.ok and res.retries >= 1
+
+
+def test_superseded_mid_transfer_is_never_committed_when_aborting() -> None:
+    core, link, sender = rig(FaultConfig(), abort_superseded=True)
+    old = np.full((TILING.ny, TILING.nx), 1, np.uint16)
+    assert sender.apply(old, 8).ok
+    calls = iter(range(10_000))
+    res = sender.apply(np.full_like(old, 2), 8, superseded=lambda: next(calls) >= 5)
+    link.settle()
+    assert res.superseded and not res.ok
+    assert np.array_equal(core.levels(), old)  # the boards still drive the previous one
+    new = np.full_like(old, 3)
+    assert sender.apply(new, 8).ok  # the next BEGIN discards the partial back buffers
+    assert np.array_equal(core.levels(), new)
+
+
+def test_superseded_is_finished_by_default() -> None:
+    core, _, sender = rig(FaultConfig())
+    levels = np.full((TILING.ny, TILING.nx), 5, np.uint16)
+    res = sender.apply(levels, 8, superseded=lambda: True)
+    assert res.ok and np.array_equal(core.levels(), levels)
+
+
+def test_output_switch_off_and_on() -> None:
+    core, _, sender = rig(FaultConfig())
+    assert sender.apply(np.ones((TILING.ny, TILING.nx), np.uint16), 8).ok
+    assert all(b.enabled for b in core.boards)
+    assert sender.set_output(False).ok
+    assert not any(b.enabled for b in core.boards)
+    assert np.array_equal(core.levels(), np.ones((TILING.ny, TILING.nx)))  # buffers unchanged
+
+
+def test_board_of_another_tiling_refuses() -> None:
+    fmt = p.FrameFormat()
+    core = EmulatorCore(p.Tiling(20, 12, 1, 2), TIMING, fmt)  # boards think 1 × 2
+    link = SimulatedLink(core)
+    sender = Sender(link, p.Tiling(20, 12, 2, 1), fmt, TIMING)  # gateway thinks 2 × 1
+    res = sender.apply(np.zeros((12, 20), np.uint16), 8)
+    assert not res.ok and "refused" in res.error

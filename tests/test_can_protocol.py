@@ -1,0 +1,203 @@
+"""The CAN protocol: tiling, bit-packing, frame layouts, the DBC and CAN logs decoded with it."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import can
+import cantools
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from common.can import dbc
+from common.can import protocol as p
+from common.can.bus import from_message, to_message
+from common.can.emulator import EmulatorCore
+from common.can.frame import Frame
+from common.can.simbus import SimulatedLink
+from common.can.transfer import Sender
+from common.can.wiretime import BusTiming
+from common.rig import load_rig
+
+TIMING = BusTiming(500_000, 2_000_000)
+
+
+@pytest.fixture(scope="module")
+def db() -> cantools.database.can.Database:
+    return cantools.database.load_file(str(dbc.DBC_PATH))
+
+
+# -- tiling and packing ----------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("shape", [(50, 50, 2, 2), (50, 50, 1, 1), (50, 50, 3, 2), (7, 5, 7, 1)])
+def test_tiles_cover_every_element_once(shape: tuple[int, int, int, int]) -> None:
+    nx, ny, bx, by = shape
+    tiling = p.Tiling(nx, ny, bx, by)
+    hits = np.zeros((ny, nx), int)
+    for t in tiling.tiles():
+        hits[t.y0 : t.y1, t.x0 : t.x1] += 1
+    assert (hits == 1).all()
+
+
+def test_paper_rig_layout_counts() -> None:
+    # 2 × 2 boards of 25 × 25 = 625 elements; 8 bits: 625 bytes = ⌈625/8⌉ = 79 chunks per board
+    # (316 in all); 4 bits: ⌈625·4/8⌉ = 313 bytes = 40 chunks; FD 8 bits: ⌈625/64⌉ = 10
+    tiling = p.Tiling.from_rig(load_rig())
+    assert p.Layout(tiling, 8, False).total_chunks == 4 * 79
+    assert p.Layout(tiling, 4, False).total_chunks == 4 * 40
+    assert p.Layout(tiling, 8, True).total_chunks == 4 * 10
+    assert p.Layout(tiling, 8, False).payload_bytes == 2500
+    assert p.Layout(tiling, 4, False).n_bytes(0) == 313
+
+
+@settings(max_examples=60, deadline=None)
+@given(bits=st.integers(4, 8), n=st.integers(0, 700), seed=st.integers(0, 2**31))
+def test_pack_unpack_round_trip(bits: int, n: int, seed: int) -> None:
+    levels = np.random.default_rng(seed).integers(0, 1 << bits, n).astype(np.uint16)
+    packed = p.pack_levels(levels, bits)
+    assert len(packed) == (n * bits + 7) // 8  # fewer bits, fewer bytes
+    assert np.array_equal(p.unpack_levels(packed, n, bits), levels)
+
+
+def test_pack_is_msb_first() -> None:
+    # levels 0xA, 0x3, 0xF at 4 bits → 1010 0011 1111 0000
+    assert p.pack_levels(np.array([0xA, 0x3, 0xF]), 4) == bytes([0xA3, 0xF0])
+    # 5 bits: 10101 00011 → 10101000 11000000
+    assert p.pack_levels(np.array([0b10101, 0b00011]), 5) == bytes([0b10101000, 0b11000000])
+
+
+def test_bad_inputs_name_the_field() -> None:
+    with pytest.raises(ValueError, match="bits = 3"):
+        p.Layout(p.Tiling(50, 50, 2, 2), 3, False)
+    with pytest.raises(ValueError, match="do not fit 4 bits"):
+        p.pack_levels(np.array([16]), 4)
+    with pytest.raises(ValueError, match="boards_x × boards_y = 9 × 9"):
+        p.Tiling(50, 50, 9, 9)
+    with pytest.raises(ValueError, match="chunk id range"):
+        p.Layout(p.Tiling(100, 100, 1, 1), 8, False)
+
+
+# -- frames -------------------------------------------------------------------------------------
+
+
+def test_every_frame_kind_round_trips() -> None:
+    tiling = p.Tiling(50, 50, 2, 2)
+    for fmt in (p.FrameFormat(fd=False), p.FrameFormat(fd=True)):
+        assert p.decode_frame(p.begin_frame(fmt, 7, 5, tiling)) == p.Begin(7, 5, fmt.fd, 2, 2)
+        assert p.decode_frame(p.check_frame(fmt, 9)) == p.Check(9)
+        assert p.decode_frame(p.commit_frame(fmt, 9, True)) == p.Commit(9, True)
+        assert p.decode_frame(p.output_frame(fmt, False)) == p.Output(False)
+        ack = p.Ack(3, p.AckKind.BUFFER, p.FLAG_COMPLETE, 9, 0xDEADBEEF, 0)
+        assert p.decode_frame(p.ack_frame(fmt, ack)) == ack
+
+
+def test_crc8_refuses_any_single_damaged_byte() -> None:
+    frame = p.commit_frame(p.FrameFormat(), 42, True)
+    for i in range(len(frame.data)):
+        for x in range(1, 256):
+            data = bytearray(frame.data)
+            data[i] ^= x
+            with pytest.raises(p.ProtocolError, match="CRC-8"):
+                p.decode_frame(Frame(frame.arbitration_id, bytes(data)))
+
+
+def test_unknown_and_short_frames_are_refused() -> None:
+    with pytest.raises(p.ProtocolError, match="not used"):
+        p.decode_frame(Frame(0x7E0, b""))
+    with pytest.raises(p.ProtocolError, match="length 7, expected 8"):
+        p.decode_frame(Frame(p.CHUNK_CLASSIC_BASE, bytes(7)))
+
+
+def test_python_can_message_conversion_round_trips() -> None:
+    for f in (Frame(0x123, b"\x01\x02"), Frame(0x400, bytes(range(64)), is_fd=True, brs=True)):
+        assert from_message(to_message(f)) == f
+
+
+# -- DBC --------------------------------------------------------------------------------------
+
+
+def test_committed_dbc_is_what_the_generator_writes() -> None:
+    assert dbc.DBC_PATH.read_text(encoding="utf-8") == dbc.generate()
+
+
+def test_dbc_matches_the_protocol(db: cantools.database.can.Database) -> None:
+    fmt = p.FrameFormat()
+    tiling = p.Tiling(50, 50, 2, 2)
+    begin = p.begin_frame(fmt, 17, 6, tiling)
+    assert db.decode_message(begin.arbitration_id, begin.data) == {
+        "Seq": 17, "Bits": 6, "FdChunks": 0, "BoardsX": 2, "BoardsY": 2, "Crc8": begin.data[-1]}
+    commit = p.commit_frame(fmt, 3, True)
+    assert db.decode_message(commit.arbitration_id, commit.data)["Enable"] == 1
+    ack = p.ack_frame(fmt, p.Ack(5, p.AckKind.COMMITTED, p.FLAG_COMPLETE | p.FLAG_ENABLED,
+                                  3, 0x12345678, 2))
+    got = db.decode_message(ack.arbitration_id, ack.data, decode_choices=False)
+    assert (got["Kind"], got["Flags"], got["Seq"], got["Crc32"], got["Missing"]) == (
+        2, 3, 3, 0x12345678, 2)
+    assert db.get_message_by_frame_id(p.CHUNK_FD_BASE + 9).is_fd
+    assert not db.get_message_by_frame_id(p.CHUNK_CLASSIC_BASE + 9).is_fd
+    # cantools encodes a BEGIN byte-identical to the protocol's (CRC-8 given as a signal)
+    enc = db.encode_message(p.ID_BEGIN, {"Seq": 17, "Bits": 6, "FdChunks": 0, "BoardsX": 2,
+                                         "BoardsY": 2, "Crc8": begin.data[-1]})
+    assert bytes(enc) == begin.data
+
+
+class RecordingLink(SimulatedLink):
+    """A simulated link that also keeps every frame in both directions, with times."""
+
+    def __init__(self, core: EmulatorCore) -> None:
+        super().__init__(core)
+        self.log: list[tuple[float, Frame]] = []
+
+    def send(self, frame: Frame) -> None:
+        self.log.append((self.t_s, frame))
+        super().send(frame)
+
+    def recv(self, timeout_s: float) -> Frame | None:
+        f = super().recv(timeout_s)
+        if f is not None:
+            self.log.append((self.t_s, f))
+        return f
+
+
+@pytest.mark.parametrize(("suffix", "fd"), [(".asc", False), (".blf", False), (".blf", True)])
+def test_can_log_decodes_with_the_dbc(
+    tmp_path: Path, db: cantools.database.can.Database, suffix: str, fd: bool
+) -> None:
+    tiling = p.Tiling(50, 50, 2, 2)
+    fmt = p.FrameFormat(fd=fd)
+    link = RecordingLink(EmulatorCore(tiling, TIMING, fmt))
+    sender = Sender(link, tiling, fmt, TIMING)
+    levels = np.random.default_rng(3).integers(0, 256, (50, 50)).astype(np.uint16)
+    assert sender.apply(levels, 8).ok
+    path = tmp_path / f"transfer{suffix}"
+    with can.Logger(str(path)) as logger:  # python-can picks ASC or BLF from the suffix
+        for t, f in link.log:
+            msg = to_message(f)
+            msg.timestamp = 1_700_000_000.0 + t
+            logger.on_message_received(msg)
+    decoded = []
+    for msg in can.LogReader(str(path)):
+        decoded.append((msg.arbitration_id, db.decode_message(msg.arbitration_id, msg.data)))
+    assert len(decoded) == len(link.log)
+    # the chunks, decoded by cantools alone, reassemble board 2's stream; its ACK's Crc32
+    # (decoded by cantools) is the CRC-32 of exactly that stream
+    layout = p.Layout(tiling, 8, fd)
+    first, n = layout.first_chunk(2), layout.n_chunks(2)
+    base = p.CHUNK_FD_BASE if fd else p.CHUNK_CLASSIC_BASE
+    stream = b""
+    for fid, sig in decoded:
+        if base + first <= fid < base + first + n:
+            if fd:
+                stream += b"".join(sig[f"W{k}"].to_bytes(8, "little") for k in range(8))
+            else:
+                stream += bytes(sig[f"B{k}"] for k in range(8))
+    stream = stream[: layout.n_bytes(2)]
+    assert np.array_equal(
+        p.unpack_levels(stream, 625, 8).reshape(25, 25), levels[25:50, 0:25]
+    )
+    acks = [s for fid, s in decoded if fid == p.ACK_BASE + 2]
+    assert acks and acks[0]["Kind"] == "BUFFER" and acks[0]["Crc32"] == p.crc32(stream)
+    assert any(fid == p.ID_COMMIT for fid, _ in decoded)
