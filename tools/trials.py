@@ -1,0 +1,563 @@
+"""``python -m tools.trials --scenario FILE --trials N [--seed S] [--hold-s T] --json FILE``:
+repeated automated trapping trials on the whole simulated rig (the paper's Table I).
+
+Starts the full multi-process system on loopback: router, python-can-remote CAN server,
+FPGA emulator, gateway, hologram, simulator (with the scenario), cameras H and V, locator,
+timing and controller, each through its launch script in ``deploy/launch/`` when there is one
+(``python -m services.<name>`` otherwise), with the process helpers of ``tests/harness.py``.
+
+Then N drops in sequence. For each: the controller is disarmed, the simulator reset
+(``simulator/reset?seed=S+i``), the controller armed with the scenario's material (positive
+contrast → octahedral trap, negative → focus) and the chosen strategy, the particle dropped
+(``simulator/drop``). A trial is *trapped* when the controller reaches "holding" and stays
+there for ``--hold-s`` seconds before ``--timeout-s``; it fails when the controller gives up
+("failed") or time runs out.
+
+Truth comes from the simulator's SimTruth key (this runner may read it; no loop service
+does). Per trial: material, diameter, trapped, time to trap (drop → holding), hold time,
+the particle's true position (mean over the last second of the hold), the applied trap's
+position, their deviation, t_dip, t_trans and frame-to-field latency (the timing service's
+medians at the end of the trial), attempts, frames dropped and the real-time factor.
+Printed as a Table-I-like table, written as JSON with a summary (success rate, median and
+p90 deviation, latency medians and p90, real-time factor, frames dropped).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import queue
+import sys
+import threading
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from common import messages as m
+from common.keys import Topic
+from common.rig import ConfigError, load_rig
+from services.controller.config import STRATEGIES
+from services.simulator.scenario import load_scenario
+from services.simulator.twin import particle_of
+from tests.harness import REPO, Proc, RigProcesses
+
+LAUNCH = REPO / "deploy" / "launch"
+CAN_CHANNEL = "acoustrap"
+
+
+# ---------------------------------------------------------------------------------------
+# Records
+
+
+@dataclass
+class TrialRecord:
+    """One drop (SI units; positions in {C_T})."""
+
+    trial: int
+    seed: int
+    material: str
+    particle: str
+    diameter_m: float
+    strategy: str
+    trapped: bool
+    outcome: str  # "held", "failed: <reason>", "timeout in <state>"
+    time_to_trap_s: float | None
+    hold_time_s: float
+    attempts: int
+    release_position_m: list[float]
+    particle_position_m: list[float] | None
+    trap_position_m: list[float] | None
+    deviation_m: float | None
+    t_dip_s: float | None
+    t_trans_s: float | None
+    frame_to_field_s: float | None
+    trap_commands: int
+    frames_dropped: int
+    real_time_factor: float | None
+    duration_s: float
+
+
+@dataclass
+class Observed:
+    """Messages the runner watches, gathered by Zenoh callbacks (thread-safe)."""
+
+    lock: threading.Lock = field(default_factory=threading.Lock)
+    states: queue.Queue = field(default_factory=queue.Queue)
+    truth: m.SimTruth | None = None
+    truths: list[m.SimTruth] = field(default_factory=list)  # since the trial began
+    traps: dict[int, m.TrapCommand] = field(default_factory=dict)
+    estimate: m.TimingEstimate | None = None
+    estimates: list[m.TimingEstimate] = field(default_factory=list)
+    trap_commands: int = 0
+
+    def on_truth(self, msg: m.SimTruth) -> None:
+        with self.lock:
+            self.truth = msg
+            self.truths.append(msg)
+
+    def on_trap(self, msg: m.TrapCommand) -> None:
+        with self.lock:
+            self.traps[msg.trap_id] = msg
+            self.trap_commands += 1
+            if len(self.traps) > 4096:
+                for k in sorted(self.traps)[:1024]:
+                    del self.traps[k]
+
+    def on_estimate(self, msg: m.TimingEstimate) -> None:
+        with self.lock:
+            self.estimate = msg
+            self.estimates.append(msg)
+
+    def begin_trial(self) -> None:
+        with self.lock:
+            self.truths = []
+            self.trap_commands = 0
+
+
+# ---------------------------------------------------------------------------------------
+# The system
+
+
+def material_of(scenario_path: Path, rig_name: str) -> tuple[str, str, float]:
+    """(contrast "positive"/"negative", particle label, diameter m) of a scenario's particle:
+    the sign of the monopole contrast f1 (PS ≈ +0.46, PDMS ≈ −1.0) decides the trap."""
+    rig = load_rig(overrides=[f"name={rig_name}"])
+    sc = load_scenario(scenario_path, rig)
+    particle = particle_of(sc)
+    contrast = "positive" if particle.material.f1(rig.medium) > 0 else "negative"
+    return contrast, particle.label, particle.diameter_m
+
+
+class System:
+    """The whole process set on one router, and the runner's Zenoh views of it."""
+
+    def __init__(self, rig: RigProcesses, scenario: Path, controller_sets: list[str],
+                 verbose: bool = False) -> None:
+        self.rig = rig
+        self.scenario = scenario
+        self.controller_sets = controller_sets
+        self.verbose = verbose
+        self.obs = Observed()
+        self.procs: dict[str, Proc] = {}
+
+    def _launch(self, service: str, *args: str, instance: str | None = None,
+                timeout: float = 60.0) -> Proc:
+        """Start one service through its launch script (or ``python -m``) and wait for its
+        liveliness token."""
+        script = LAUNCH / f"{service}.sh"
+        flags = ["--connect", self.rig.endpoint, *self.rig._rig_flags(), *args]
+        if instance is not None:
+            flags += ["--instance", instance]
+        name = f"{service}-{instance}" if instance else service
+        if script.exists():
+            argv = ["bash", str(script), *flags]
+        else:
+            argv = [sys.executable, "-m", f"services.{service}", *flags]
+        proc = self.rig.spawn(name, argv)
+        try:
+            self.rig.wait_alive(service, instance, timeout=timeout, proc=proc)
+        except Exception as exc:
+            raise RuntimeError(f"{name} did not come up: {exc}\n{proc.log()[-4000:]}") from exc
+        self.procs[name] = proc
+        self._say(f"  {name} up (pid {proc.pid})")
+        return proc
+
+    def _say(self, text: str) -> None:
+        if self.verbose:
+            print(text, file=sys.stderr)
+
+    def start(self) -> None:
+        rig = self.rig
+        _, url = rig.start_can_server(CAN_CHANNEL)
+        port = url.rsplit(":", 1)[1].strip("/")
+        bus = ["--set", f"bus.port={port}", "--set", f"bus.channel={CAN_CHANNEL}"]
+        self._launch("fpga_emulator", *bus)
+        self._launch("gateway", *bus)
+        self._launch("hologram")
+        self._launch("simulator", "--set", f"scenario={self.scenario}")
+        for cam in ("H", "V"):
+            self._launch("camera", instance=cam)
+        self._launch("locator")
+        self._launch("timing")
+        ctl_flags: list[str] = []
+        for s in self.controller_sets:
+            ctl_flags += ["--set", s]
+        self._launch("controller", *ctl_flags)
+        k = rig.keys
+        s = rig.session
+        self._subs = [
+            s.declare_subscriber(k.topic("simulator", Topic.TRUTH),
+                                 self._decoder(m.SimTruth, self.obs.on_truth)),
+            s.declare_subscriber(k.topic("controller", Topic.STATE),
+                                 self._decoder(m.ControllerState, self.obs.states.put)),
+            s.declare_subscriber(k.topic("controller", Topic.TRAP),
+                                 self._decoder(m.TrapCommand, self.obs.on_trap)),
+            s.declare_subscriber(k.topic("timing", Topic.ESTIMATE),
+                                 self._decoder(m.TimingEstimate, self.obs.on_estimate)),
+        ]
+        self.command_pub = s.declare_publisher(k.topic("controller", Topic.COMMAND))
+        deadline = time.monotonic() + 10
+        while not self.command_pub.matching_status:
+            if time.monotonic() > deadline:
+                raise RuntimeError("the controller does not subscribe to its command key")
+            time.sleep(0.02)
+
+    @staticmethod
+    def _decoder(cls: type, handler: Any) -> Any:
+        def on(sample: Any) -> None:
+            try:
+                handler(m.decode(sample.payload.to_bytes(), sample.encoding, cls))
+            except m.MessageError as exc:
+                print(f"trials: refused {cls.__name__}: {exc}", file=sys.stderr)
+
+        return on
+
+    # -- controls ---------------------------------------------------------------------------
+    def command(self, action: str, material: str = "", strategy: str = "") -> None:
+        payload, enc = m.encode(m.ControllerCommand(action=action, material=material,
+                                                    strategy=strategy))
+        self.command_pub.put(payload, encoding=enc)
+
+    def query_sim(self, what: str, params: str = "") -> m.SimTruth:
+        """Ask one of the simulator's queryables (reset, drop, truth)."""
+        key = self.rig.keys.topic("simulator", what) + (f"?{params}" if params else "")
+        for reply in self.rig.session.get(key, timeout=10.0):
+            if reply.ok is not None:
+                return m.decode(reply.ok.payload.to_bytes(), reply.ok.encoding, m.SimTruth)
+            raise RuntimeError(f"simulator/{what}: {reply.err.payload.to_bytes().decode()}")
+        raise RuntimeError(f"simulator/{what}: no reply")
+
+    def wait_state(self, wanted: tuple[str, ...], timeout: float) -> m.ControllerState | None:
+        deadline = time.monotonic() + timeout
+        while time.monotonic() < deadline:
+            try:
+                st = self.obs.states.get(timeout=0.1)
+            except queue.Empty:
+                continue
+            if st.state in wanted:
+                return st
+        return None
+
+    def drop_counters(self) -> int:
+        """Frames lost so far: the simulator's dropped and late frames plus the stale frames
+        the cameras and the locator dropped (status counters)."""
+        total = 0
+        for service, inst in (("simulator", None), ("camera", "H"), ("camera", "V"),
+                              ("locator", None)):
+            try:
+                st = self.rig.status(service, inst, timeout=2.0)
+            except TimeoutError:
+                continue
+            total += sum(v for k, v in st.counters.items()
+                         if k.startswith(("frames_dropped", "frames_late", "dropped_stale")))
+        return total
+
+    def stop(self) -> None:
+        for sub in getattr(self, "_subs", []):
+            sub.undeclare()
+
+
+# ---------------------------------------------------------------------------------------
+# One trial
+
+
+def _median(stat: m.LatencyStat | None) -> float | None:
+    return None if stat is None or stat.source != "measured" else stat.median_s
+
+
+def run_trial(system: System, trial: int, seed: int, material: str, label: str,
+              diameter_m: float, strategy: str, hold_s: float, timeout_s: float) -> TrialRecord:
+    """One drop; see the module docstring."""
+    obs = system.obs
+    t_start = time.monotonic()
+    system.command("disarm")  # refused when idle already: harmless
+    system.query_sim("reset", f"seed={seed}")
+    deadline = time.monotonic() + 5.0
+    while time.monotonic() < deadline:  # the previous trap off before the next drop
+        t = obs.truth
+        if t is not None and not t.array_enabled:
+            break
+        time.sleep(0.05)
+    while not obs.states.empty():
+        obs.states.get_nowait()
+    system.command("arm", material=material, strategy=strategy)
+    if system.wait_state(("armed", "acquiring"), 10.0) is None:
+        raise RuntimeError("the controller did not arm within 10 s")
+    dropped_before = system.drop_counters()
+    obs.begin_trial()
+    release = system.query_sim("drop")
+    t_drop = time.monotonic()
+    state, reason, attempts = "armed", "", 0
+    hold_since: float | None = None
+    first_hold: float | None = None
+    held_s = 0.0
+    trapped = False
+    while True:
+        now = time.monotonic()
+        if hold_since is not None and now - hold_since >= hold_s:
+            trapped = True
+            held_s = now - hold_since
+            break
+        if now - t_drop > timeout_s:
+            break
+        try:
+            st = obs.states.get(timeout=0.05)
+        except queue.Empty:
+            continue
+        if st.state != state or st.reason != reason:
+            system._say(f"    [{now - t_drop:6.2f} s] {st.state}: {st.reason}")
+        state, reason, attempts = st.state, st.reason, max(attempts, st.attempts)
+        if state == "holding":
+            if hold_since is None:
+                hold_since = now
+                first_hold = first_hold or now
+        elif hold_since is not None:
+            held_s = max(held_s, now - hold_since)
+            hold_since = None
+        if state == "failed":
+            break
+    end = time.monotonic()
+    with obs.lock:
+        truths = list(obs.truths)
+        traps = dict(obs.traps)
+        estimate = obs.estimate
+        n_traps = obs.trap_commands
+    # The particle's position: mean of the truth over the last second of the hold.
+    particle = trap = deviation = None
+    if trapped:
+        window = [t for t in truths if t.present and t.t_ns >= truths[-1].t_ns - 10**9]
+        if window:
+            particle_arr = np.mean([t.position_m for t in window], axis=0)
+            applied = traps.get(window[-1].array_trap_id)
+            if applied is not None and applied.kind != "off":
+                trap_arr = applied.position_m
+                deviation = float(np.linalg.norm(particle_arr - trap_arr))
+                trap = trap_arr.tolist()
+            particle = particle_arr.tolist()
+    rtf = [t.real_time_factor for t in truths if t.real_time_factor > 0]
+    if trapped:
+        outcome = "held"
+    elif state == "failed":
+        outcome = f"failed: {reason}"
+    else:
+        outcome = f"timeout in {state}"
+    system.command("disarm")
+    return TrialRecord(
+        trial=trial, seed=seed, material=material, particle=label, diameter_m=diameter_m,
+        strategy=strategy, trapped=trapped, outcome=outcome,
+        time_to_trap_s=None if first_hold is None else first_hold - t_drop,
+        hold_time_s=held_s, attempts=attempts,
+        release_position_m=release.position_m.tolist(),
+        particle_position_m=particle, trap_position_m=trap, deviation_m=deviation,
+        t_dip_s=_median(estimate.t_dip) if estimate else None,
+        t_trans_s=_median(estimate.t_trans) if estimate else None,
+        frame_to_field_s=_median(estimate.frame_to_field) if estimate else None,
+        trap_commands=n_traps,
+        frames_dropped=max(0, system.drop_counters() - dropped_before),
+        real_time_factor=float(np.mean(rtf)) if rtf else None,
+        duration_s=end - t_start,
+    )
+
+
+# ---------------------------------------------------------------------------------------
+# Summary and table
+
+
+def _pct(values: list[float], q: float) -> float | None:
+    return float(np.percentile(values, q)) if values else None
+
+
+def summarise(records: list[TrialRecord], estimate: m.TimingEstimate | None) -> dict[str, Any]:
+    """Success rate, deviation median/p90, latencies (medians and p90), RTF, frames lost."""
+    n = len(records)
+    ok = [r for r in records if r.trapped]
+    dev = [r.deviation_m for r in ok if r.deviation_m is not None]
+    ttt = [r.time_to_trap_s for r in ok if r.time_to_trap_s is not None]
+    rtf = [r.real_time_factor for r in records if r.real_time_factor is not None]
+
+    def lat(name: str) -> dict[str, Any]:
+        stat = getattr(estimate, name) if estimate is not None else None
+        per_trial = [v for r in records if (v := getattr(r, f"{name}_s")) is not None]
+        return {
+            "median_s": stat.median_s if stat is not None else None,
+            "p90_s": stat.p90_s if stat is not None else None,
+            "count": stat.count if stat is not None else 0,
+            "source": stat.source if stat is not None else "none",
+            "median_of_trials_s": _pct(per_trial, 50),
+        }
+
+    return {
+        "trials": n,
+        "trapped": len(ok),
+        "success_rate": len(ok) / n if n else 0.0,
+        "deviation_median_m": _pct(dev, 50),
+        "deviation_p90_m": _pct(dev, 90),
+        "time_to_trap_median_s": _pct(ttt, 50),
+        "attempts_mean": float(np.mean([r.attempts for r in records])) if records else None,
+        "trap_commands_mean": float(np.mean([r.trap_commands for r in records]))
+        if records else None,
+        "t_dip": lat("t_dip"),
+        "t_trans": lat("t_trans"),
+        "frame_to_field": lat("frame_to_field"),
+        "real_time_factor_mean": float(np.mean(rtf)) if rtf else None,
+        "real_time_factor_min": float(np.min(rtf)) if rtf else None,
+        "frames_dropped": int(sum(r.frames_dropped for r in records)),
+    }
+
+
+def _xyz(v: list[float] | None) -> str:
+    return "-" if v is None else ", ".join(f"{x * 1e3:.3f}" for x in v)
+
+
+def _num(v: float | None, scale: float = 1.0, fmt: str = ".3f") -> str:
+    return "-" if v is None or not math.isfinite(v) else format(v * scale, fmt)
+
+
+def table(records: list[TrialRecord], summary: dict[str, Any]) -> str:
+    """A Table-I-like text table (mm, s) and the summary lines."""
+    head = (f"{'No.':>3}  {'Material':<9} {'Size':>6}  {'Trapped':<7} {'to trap s':>9} "
+            f"{'held s':>7} {'att':>3}  {'Particle position (mm)':<26} "
+            f"{'Trap position (mm)':<26} {'Dev. mm':>7}")
+    lines = [head, "-" * len(head)]
+    for r in records:
+        lines.append(
+            f"{r.trial:>3}  {r.particle.split()[0]:<9} {r.diameter_m * 1e6:>4.0f}µm  "
+            f"{'yes' if r.trapped else 'no':<7} {_num(r.time_to_trap_s, 1, '.2f'):>9} "
+            f"{r.hold_time_s:>7.1f} {r.attempts:>3}  {_xyz(r.particle_position_m):<26} "
+            f"{_xyz(r.trap_position_m):<26} {_num(r.deviation_m, 1e3):>7}"
+        )
+    s = summary
+    lines += [
+        "-" * len(head),
+        f"success {s['trapped']}/{s['trials']} ({100 * s['success_rate']:.0f} %)   deviation "
+        f"median {_num(s['deviation_median_m'], 1e3)} mm, p90 {_num(s['deviation_p90_m'], 1e3)} "
+        f"mm   time to trap median {_num(s['time_to_trap_median_s'], 1, '.2f')} s",
+        "latency (median / p90 ms): "
+        + "   ".join(
+            f"{name} {_num(s[name]['median_s'], 1e3, '.1f')} / {_num(s[name]['p90_s'], 1e3, '.1f')}"
+            f" ({s[name]['source']}, n={s[name]['count']})"
+            for name in ("t_dip", "t_trans", "frame_to_field")
+        ),
+        f"real-time factor mean {_num(s['real_time_factor_mean'], 1, '.3f')} (min "
+        f"{_num(s['real_time_factor_min'], 1, '.3f')})   frames dropped {s['frames_dropped']}"
+        f"   trap commands per trial {_num(s['trap_commands_mean'], 1, '.1f')}",
+    ]
+    return "\n".join(lines)
+
+
+def progress(i: int, n: int, trapped: int, width: int = 30) -> None:
+    """A one-line progress bar on stderr."""
+    done = round(width * i / n) if n else width
+    sys.stderr.write(f"\r[{'#' * done}{'.' * (width - done)}] {i}/{n} trials, {trapped} trapped")
+    sys.stderr.flush()
+    if i == n:
+        sys.stderr.write("\n")
+
+
+# ---------------------------------------------------------------------------------------
+# Command line
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="python -m tools.trials", description=__doc__.split("\n")[0])
+    p.add_argument("--scenario", required=True, help="simulator scenario TOML file")
+    p.add_argument("--trials", type=int, default=5, help="number of drops (default 5)")
+    p.add_argument("--seed", type=int, default=1, help="trial i resets the simulator with S+i")
+    p.add_argument("--hold-s", type=float, default=5.0,
+                   help="seconds the particle must stay held to count as trapped (default 5)")
+    p.add_argument("--timeout-s", type=float, default=25.0,
+                   help="give up a trial this long after the drop (default 25)")
+    p.add_argument("--strategy", choices=STRATEGIES, default=None,
+                   help="controller strategy (default: the controller config's)")
+    p.add_argument("--material", choices=("positive", "negative"), default=None,
+                   help="override the contrast derived from the scenario's particle")
+    p.add_argument("--controller-set", action="append", default=[], metavar="FIELD=VALUE",
+                   help="extra --set flag for the controller (repeatable)")
+    p.add_argument("--json", required=True, help="write the records and summary here")
+    p.add_argument("--verbose", action="store_true", help="print processes and transitions")
+    return p
+
+
+def validate(args: argparse.Namespace) -> Path:
+    """Refuse bad arguments with the flag's name and value; returns the scenario path."""
+    if args.trials < 1:
+        raise ConfigError(f"--trials = {args.trials}: must be at least 1")
+    if not (args.hold_s >= 0 and math.isfinite(args.hold_s)):
+        raise ConfigError(f"--hold-s = {args.hold_s}: must be a finite number ≥ 0")
+    if not (args.timeout_s > args.hold_s and math.isfinite(args.timeout_s)):
+        raise ConfigError(f"--timeout-s = {args.timeout_s}: must exceed --hold-s")
+    if args.seed < 0:
+        raise ConfigError(f"--seed = {args.seed}: must be ≥ 0")
+    path = Path(args.scenario)
+    if not path.is_absolute():
+        path = (Path.cwd() / path).resolve()
+    if not path.is_file():
+        raise ConfigError(f"--scenario = {args.scenario!r}: no such file")
+    return path
+
+
+def run(args: argparse.Namespace, scenario: Path) -> dict[str, Any]:
+    """Start the system, run every trial, return the JSON document."""
+    rig_name = "trials"
+    material, label, diameter = material_of(scenario, rig_name)
+    material = args.material or material
+    strategy = args.strategy or ""
+    records: list[TrialRecord] = []
+    t0 = time.monotonic()
+    with RigProcesses(rig_name=rig_name) as rig:
+        system = System(rig, scenario, args.controller_set, verbose=args.verbose)
+        try:
+            system.start()
+            status = rig.status("controller")
+            strategy = strategy or status.details["strategy"]
+            progress(0, args.trials, 0)
+            for i in range(args.trials):
+                rec = run_trial(system, i + 1, args.seed + i, material, label, diameter,
+                                strategy, args.hold_s, args.timeout_s)
+                records.append(rec)
+                system._say(f"  trial {i + 1}: {rec.outcome}")
+                progress(i + 1, args.trials, sum(r.trapped for r in records))
+            estimate = system.obs.estimate
+        except BaseException:
+            print(f"trials: process logs in {rig.tmp}", file=sys.stderr)
+            raise
+        finally:
+            system.stop()
+    summary = summarise(records, estimate)
+    summary["wall_time_s"] = time.monotonic() - t0
+    return {
+        "scenario": str(scenario),
+        "particle": label,
+        "material": material,
+        "strategy": strategy,
+        "hold_s": args.hold_s,
+        "timeout_s": args.timeout_s,
+        "seed": args.seed,
+        "controller_set": args.controller_set,
+        "trials": [asdict(r) for r in records],
+        "summary": summary,
+    }
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    try:
+        scenario = validate(args)
+    except ConfigError as exc:
+        print(f"trials: {exc}", file=sys.stderr)
+        return 2
+    doc = run(args, scenario)
+    records = [TrialRecord(**r) for r in doc["trials"]]
+    print(f"{doc['particle']} ({doc['material']} contrast), strategy {doc['strategy']}, "
+          f"scenario {Path(doc['scenario']).name}")
+    print(table(records, doc["summary"]))
+    Path(args.json).write_text(json.dumps(doc, indent=2))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
