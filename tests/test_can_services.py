@@ -1,0 +1,156 @@
+"""Gateway and FPGA emulator as real processes: real router, real python-can-remote server."""
+
+from __future__ import annotations
+
+import queue
+import time
+from collections.abc import Iterator
+
+import numpy as np
+import pytest
+
+from common import messages as m
+from common.keys import Topic
+from tests.harness import RigProcesses, get_queue, wait_for
+
+pytestmark = pytest.mark.integration
+
+POS = np.array([0.025, 0.025, 0.04])
+
+
+def hologram(trap_id: int, levels: np.ndarray, bits: int = 8, enabled: bool = True) -> m.Hologram:
+    return m.Hologram(trap_id=trap_id, kind="focus", position_m=POS, levels=levels, bits=bits,
+                      enabled=enabled, trace=m.Trace(trigger_id=trap_id, capture_ns=time.time_ns()))
+
+
+class CanRig:
+    """Router, CAN server, emulator and gateway, with queues on applied and array state."""
+
+    def __init__(self, rig: RigProcesses, port: str) -> None:
+        self.rig, self.port = rig, port
+        self.applied = rig.subscribe(rig.keys.topic("gateway", Topic.APPLIED), m.Applied)
+        self.array = rig.subscribe(rig.keys.topic("fpga", Topic.ARRAY), m.ArrayState)
+        self.key = rig.keys.topic("hologram", Topic.PHASES)
+        rig.wait_subscribers(self.key)
+
+    def send(self, holo: m.Hologram) -> tuple[m.Applied, m.ArrayState | None]:
+        self.rig.put(self.key, holo)
+        applied = get_queue(self.applied, 10, "Applied")
+        state = get_queue(self.array, 10, "ArrayState") if applied.ok else None
+        return applied, state
+
+    def drain(self) -> None:
+        for q in (self.applied, self.array):
+            while True:
+                try:
+                    q.get_nowait()
+                except queue.Empty:
+                    break
+
+
+@pytest.fixture(scope="module")
+def can_rig() -> Iterator[CanRig]:
+    with RigProcesses() as rig:
+        _, url = rig.start_can_server()
+        port = url.rsplit(":", 1)[1].strip("/")
+        rig.start("fpga_emulator", "--set", f"bus.port={port}", "--set", "faults.drop_rate=0.0")
+        rig.start("gateway", "--set", f"bus.port={port}", "--set", "watchdog.timeout_s=1.5",
+                  "--set", "watchdog.action=off")
+        yield CanRig(rig, port)
+
+
+def test_hologram_arrives_bit_exact(can_rig: CanRig) -> None:
+    rng = np.random.default_rng(11)
+    for trap_id, bits in ((1, 8), (2, 4), (3, 6)):
+        levels = rng.integers(0, 1 << bits, (50, 50)).astype(np.uint16)
+        applied, state = can_rig.send(hologram(trap_id, levels, bits))
+        assert applied.ok, applied.error
+        assert applied.trap_id == trap_id and applied.retries == 0
+        assert state is not None and state.trap_id == trap_id and state.bits == bits
+        assert state.enabled and np.array_equal(state.levels, levels)
+        assert applied.t_tx_start_ns <= applied.t_commit_ns
+        assert {f"commit/{b}" for b in range(4)} <= set(applied.board_acks_ns)
+        stages = [s.stage for s in applied.trace.stamps]
+        assert stages[-3:] == ["gateway", "can_tx", "commit"]
+    status = can_rig.rig.status("gateway")
+    assert status.counters["applied"] >= 3 and status.state == "running"
+
+
+def test_malformed_holograms_are_refused_and_counted(can_rig: CanRig) -> None:
+    rig = can_rig.rig
+    before = rig.status("gateway").counters.get("refused", 0)
+    rig.put_raw(can_rig.key, b"\x93not msgpack", m.Hologram.ENCODING)
+    rig.put(can_rig.key, hologram(90, np.zeros((40, 50), np.uint16)))  # wrong shape
+    rig.put(can_rig.key, hologram(91, np.zeros((50, 50), np.uint16), bits=12))  # too deep
+    rig.put(can_rig.key, hologram(92, np.full((50, 50), 16, np.uint16), bits=4))  # > 4 bits
+    wait_for(lambda: rig.status("gateway").counters.get("refused", 0) >= before + 4,
+             what="four refusals")
+    status = rig.status("gateway")
+    assert status.counters["refused"] == before + 4
+    assert "bits = 4" in status.last_error or "levels" in status.last_error
+    # still serving
+    levels = np.full((50, 50), 200, np.uint16)
+    applied, state = can_rig.send(hologram(93, levels))
+    assert applied.ok and np.array_equal(state.levels, levels)
+
+
+def test_faulty_bus_never_commits_a_partial_or_corrupted_hologram(can_rig: CanRig) -> None:
+    rig = can_rig.rig
+    emu = next(p for p in rig.procs if p.name.startswith("fpga_emulator"))
+    emu.stop()
+    rig.start("fpga_emulator", "--set", f"bus.port={can_rig.port}", "--set",
+              "faults.drop_rate=0.004", "--set", "faults.corrupt_rate=0.004", "--set",
+              "faults.seed=5", "--set", "faults.slow_boards=\"2\"", "--set",
+              "faults.slow_delay_s=0.01")
+    can_rig.drain()
+    rng = np.random.default_rng(5)
+    sent: dict[int, np.ndarray] = {}
+    outcomes = []
+    for trap_id in range(100, 106):
+        levels = rng.integers(0, 256, (50, 50)).astype(np.uint16)
+        sent[trap_id] = levels
+        rig.put(can_rig.key, hologram(trap_id, levels))
+        outcomes.append(get_queue(can_rig.applied, 15, "Applied"))
+    time.sleep(0.3)
+    states = []
+    while True:
+        try:
+            states.append(can_rig.array.get_nowait())
+        except queue.Empty:
+            break
+    for state in states:
+        if state.enabled:  # every applied state is one whole hologram that was sent
+            assert state.trap_id in sent, state.trap_id
+            assert np.array_equal(state.levels, sent[state.trap_id])
+    assert any(a.ok for a in outcomes), [a.error for a in outcomes]
+    assert all(a.ok or "not committed" in a.error or "COMMIT" in a.error for a in outcomes)
+    assert sum(a.retries for a in outcomes) > 0  # the faults were met and recovered from
+    details = rig.status("fpga_emulator").details
+    assert details["faults"]["dropped"] + details["faults"]["corrupted"] > 0
+
+
+def test_dead_board_is_reported_and_the_gateway_keeps_serving(can_rig: CanRig) -> None:
+    rig = can_rig.rig
+    emu = [p for p in rig.procs if p.name.startswith("fpga_emulator")][-1]
+    emu.stop()
+    rig.start("fpga_emulator", "--set", f"bus.port={can_rig.port}", "--set",
+              "faults.dead_boards=\"1\"")
+    can_rig.drain()
+    applied, _ = can_rig.send(hologram(200, np.ones((50, 50), np.uint16)))
+    assert not applied.ok and "board 1: no ACK" in applied.error
+    status = rig.status("gateway")
+    assert status.state == "running" and "board 1: no ACK" in status.last_error
+    assert status.counters["transfer_failed"] >= 1
+
+
+def test_watchdog_switches_the_array_off(can_rig: CanRig) -> None:
+    rig = can_rig.rig
+    emu = [p for p in rig.procs if p.name.startswith("fpga_emulator")][-1]
+    emu.stop()
+    rig.start("fpga_emulator", "--set", f"bus.port={can_rig.port}")
+    can_rig.drain()
+    applied, state = can_rig.send(hologram(300, np.full((50, 50), 9, np.uint16)))
+    assert applied.ok and state.enabled
+    off = get_queue(can_rig.array, 10, "ArrayState after the watchdog")  # 1.5 s of silence
+    assert not off.enabled and np.array_equal(off.levels, state.levels)
+    assert rig.status("gateway").counters["watchdog_trips"] >= 1
