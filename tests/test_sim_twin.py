@@ -7,9 +7,10 @@ import math
 
 import numpy as np
 import pytest
+from scipy.optimize import brentq
 
 from common.acoustics.field import pressure, pressure_derivatives
-from common.acoustics.gorkov import gorkov_force
+from common.acoustics.gorkov import force_from_derivatives, gorkov_force
 from common.acoustics.traps import synthesize
 from common.rig import load_rig
 from services.simulator.hydrophone import rotation_xyz
@@ -25,8 +26,8 @@ def twin(name: str, *overrides: str) -> Twin:
 
 
 def test_local_expansion_matches_shared_propagator() -> None:
-    """p, ∇p, ∇∇p from the cached expansion within 2 % of pressure_derivatives, anywhere in
-    the re-anchoring ball, and the force within 2 % of gorkov_force."""
+    """p, ∇p, ∇∇p from the cached expansion within 0.5 % of pressure_derivatives, anywhere in
+    the re-anchoring ball, the force within 2 % of gorkov_force, and exact at the anchor."""
     tw = twin("pdms700")
     tw.apply_phases(synthesize("focus", tw.geom, FOCUS))
     rng = np.random.default_rng(0)
@@ -37,20 +38,45 @@ def test_local_expansion_matches_shared_propagator() -> None:
         x = anchor + d / np.linalg.norm(d) * 0.95 * tw.field.reanchor_m
         s = tw.field.sample(x)
         p, g, h = pressure_derivatives(tw.geom, tw.field.phases, x[None], tw.field.amplitude_pa_m)
-        assert abs(s.p - p[0]) < 0.02 * abs(p[0])
-        assert np.linalg.norm(s.grad - g[0]) < 0.02 * np.linalg.norm(g[0])
-        assert np.linalg.norm(s.hess - h[0]) < 0.02 * np.linalg.norm(h[0])
-        f, _ = tw.field.force_n(x, tw.particle)
+        assert abs(s.p - p[0]) < 0.005 * abs(p[0])
+        assert np.linalg.norm(s.grad - g[0]) < 0.005 * np.linalg.norm(g[0])
+        assert np.linalg.norm(s.hess - h[0]) < 0.005 * np.linalg.norm(h[0])
+        f = force_from_derivatives(
+            np.array([s.p]), s.grad[None], s.hess[None], tw.geom, tw.particle, RIG.medium
+        )[0]
         ref = gorkov_force(tw.geom, tw.field.phases, x[None], tw.particle, RIG.medium,
                            tw.field.amplitude_pa_m)[0]
         assert np.linalg.norm(f - ref) < 0.02 * np.linalg.norm(ref)
     assert tw.field.anchors == 1  # all inside one anchor's ball
+    f, _ = tw.field.force_n(anchor, tw.particle)
+    ref = gorkov_force(tw.geom, tw.field.phases, anchor[None], tw.particle, RIG.medium,
+                       tw.field.amplitude_pa_m)[0]
+    np.testing.assert_allclose(f, ref, rtol=1e-9, atol=1e-12 * np.linalg.norm(ref))
+
+
+def axial_equilibrium_z(tw: Twin, phases: np.ndarray, xy: np.ndarray) -> float:
+    """Solve F_z(x, y, z) = W on the vertical line through ``xy`` with the shared Gor'kov force:
+    the stable crossing (F_z − W falling through 0 as z rises) nearest the focus."""
+    w = tw.particle.net_weight_n(RIG.medium)
+    amp = tw.field.amplitude_pa_m
+
+    def excess(z: float) -> float:
+        x = np.array([[xy[0], xy[1], z]])
+        return gorkov_force(tw.geom, phases, x, tw.particle, RIG.medium, amp)[0, 2] - w
+
+    zs = FOCUS[2] + np.linspace(-3e-3, 1.5e-3, 91)
+    ex = [excess(z) for z in zs]
+    brackets = [(zs[i], zs[i + 1]) for i in range(90) if ex[i] > 0 >= ex[i + 1]]
+    assert brackets, "no stable axial equilibrium: the focus cannot lift this particle"
+    lo, hi = min(brackets, key=lambda b: abs(b[0] - FOCUS[2]))
+    return brentq(excess, lo, hi, xtol=1e-9)
 
 
 def test_pdms_released_above_focus_settles_and_stays_30s() -> None:
     """PDMS 700 µm (f1 < 0: drawn to the pressure maximum) released 5 mm above a single focus
-    (common.acoustics' focus trap, Eq. 3) settles where the radiation force carries its weight,
-    a little below the focus, and is still there 30 s later."""
+    (common.acoustics' focus trap, Eq. 3) settles where the radiation force carries its weight
+    (the axial equilibrium solved here from the shared Gor'kov force), and is still there 30 s
+    later."""
     tw = twin("pdms700", "streaming.enabled=false")
     tw.apply_phases(synthesize("focus", tw.geom, FOCUS))
     tw.drop(FOCUS + np.array([0.0002, -0.0001, 0.005]), np.array([0.0, 0.0, -0.002]))
@@ -63,8 +89,9 @@ def test_pdms_released_above_focus_settles_and_stays_30s() -> None:
     path_a = np.array(path)
     # held near the focus for all of the 30 s (the paper's "stable trapping time > 60 s")
     assert np.max(np.linalg.norm(path_a - settled, axis=1)) < 20e-6
-    assert np.hypot(*(settled - FOCUS)[:2]) < 50e-6
-    assert -2e-3 < settled[2] - FOCUS[2] < 0.0
+    assert np.hypot(*(settled - FOCUS)[:2]) < 5e-6  # on the axis (the focus is symmetric)
+    z_eq = axial_equilibrium_z(tw, tw.field.phases, FOCUS[:2])
+    assert settled[2] == pytest.approx(z_eq, abs=5e-6)
     # at the equilibrium the radiation force carries the net weight (force balance)
     t = tw.truth()
     assert t.force_n[2] == pytest.approx(tw.particle.net_weight_n(RIG.medium), rel=1e-3)
@@ -119,30 +146,32 @@ def test_streaming_lifts_the_equilibrium_by_the_drag_it_adds() -> None:
     """With Eckart streaming u_s = G |p|² ẑ (G written out here), the held particle sits where
     F_ac,z − W + β(|v−u|) u_s = 0 (drag of the upward flow on a particle at rest), i.e. higher
     than without streaming."""
-    sc_scale = 200.0
-    tw = twin("pdms700", "streaming.enabled=true", f"streaming.scale={sc_scale}")
-    tw.apply_phases(synthesize("focus", tw.geom, FOCUS))
-    tw.drop(FOCUS + np.array([0.0, 0.0, 0.003]), np.zeros(3))
-    tw.step(int(6.0 / tw.dt_s))
-    t = tw.truth()
-    m = RIG.medium
-    alpha = 25e-15 * RIG.array.frequency_hz**2
-    gain = (
-        sc_scale * alpha / (m.density_kg_m3 * m.sound_speed_m_s**2)
-        * (0.5e-3) ** 2 / (4 * m.viscosity_pa_s) * (1 + 2 * math.log(0.025 / 0.5e-3))
-    )
-    u = gain * t.pressure_pa**2
-    re = m.density_kg_m3 * u * 700e-6 / m.viscosity_pa_s
-    drag = 3 * math.pi * m.viscosity_pa_s * 700e-6 * (1 + 0.15 * re**0.687) * u
-    weight = tw.particle.net_weight_n(m)
-    assert t.force_n[2] - weight + drag == pytest.approx(0.0, abs=1e-3 * weight)
-    assert u > 1e-4
-    # compare with the equilibrium without streaming
     ref = twin("pdms700", "streaming.enabled=false")
     ref.apply_phases(synthesize("focus", ref.geom, FOCUS))
     ref.drop(FOCUS + np.array([0.0, 0.0, 0.003]), np.zeros(3))
-    ref.step(int(6.0 / ref.dt_s))
-    assert t.position_m[2] > ref.truth().position_m[2] + 1e-4
+    ref.step(int(3.0 / ref.dt_s))
+    held = ref.truth()
+    m = RIG.medium
+    alpha = 25e-15 * RIG.array.frequency_hz**2
+    gain_per_scale = (
+        alpha / (m.density_kg_m3 * m.sound_speed_m_s**2)
+        * (0.5e-3) ** 2 / (4 * m.viscosity_pa_s) * (1 + 2 * math.log(0.025 / 0.5e-3))
+    )
+    # a scale that makes the streaming 5 mm/s where the particle is held without it
+    scale = 0.005 / (gain_per_scale * held.pressure_pa**2)
+    tw = twin("pdms700", "streaming.enabled=true", f"streaming.scale={scale!r}")
+    tw.apply_phases(synthesize("focus", tw.geom, FOCUS))
+    tw.drop(FOCUS + np.array([0.0, 0.0, 0.003]), np.zeros(3))
+    tw.step(int(3.0 / tw.dt_s))
+    t = tw.truth()
+    u = scale * gain_per_scale * t.pressure_pa**2
+    re = m.density_kg_m3 * u * 700e-6 / m.viscosity_pa_s
+    drag = 3 * math.pi * m.viscosity_pa_s * 700e-6 * (1 + 0.15 * re**0.687) * u
+    weight = tw.particle.net_weight_n(m)
+    assert np.linalg.norm(t.velocity_m_s) < 1e-6
+    assert t.force_n[2] - weight + drag == pytest.approx(0.0, abs=1e-3 * weight)
+    assert u > 1e-3
+    assert t.position_m[2] > held.position_m[2] + 1e-6
 
 
 def test_hydrophone_stage_misalignment_and_reading() -> None:

@@ -8,20 +8,28 @@ rig.array.source_pa_m × the scenario's ``array.amplitude_scale``. The force is 
 right in sign and in which traps hold, indicative only in magnitude. No wall or surface
 reflections are modelled (free field, as the propagator).
 
-Speed (the physics runs at ≥ 1 kHz, one point, 2500 elements). The full analytic Hessian
-from the propagator costs ~5 ms per point, far too slow per step. The simulator therefore
-uses a local plane-wave expansion of the *same* propagator about an anchor point r0 near the
-particle:
+Speed (the physics runs at ≥ 1 kHz, one point, 2500 elements). The propagator's analytic
+Hessian costs ~0.6 ms per point, too slow per step on the 2-core machine. The simulator
+therefore caches, per hologram, an expansion of the *same* propagator about an anchor point
+r0 near the particle. Per element, the term c_i = H_i(r0) q_i (``transfer_matrix`` row times
+the complex drive) is carried to r0 + δ with its exact distance r_i = |r0 + δ − c_i| and
+frozen directivity:
 
-    p(r0 + δ) ≈ Σ_i c_i exp(−i k n_i·δ),    c_i = H_i(r0) q_i,
+    p(r0 + δ) ≈ Σ_i c_i (r_i0 / r_i) exp(−i k (r_i − r_i0)),
+    ∇p ≈ Σ_i (…) (−i k n_i),     ∇∇p ≈ Σ_i (…) (−k² n_i n_iᵀ),     n_i = (r0 + δ − c_i) / r_i.
 
-with H_i(r0) the propagator's per-element transfer term at r0 (``transfer_matrix``), q_i the
-element's complex drive and n_i the unit vector from element i to r0. Its gradient and
-Hessian are analytic: ∇p = Σ c_i (−i k n_i) e_i, ∇∇p = −k² Σ c_i n_i n_iᵀ e_i. Neglected are
-the 1/r and directivity changes across δ and the wavefront's curvature; with the anchor
-renewed whenever |δ| > ``reanchor_m`` (100 µm) or the hologram changes, the relative error of
-p, ∇p and ∇∇p stays below ~1 % (tested against ``pressure_derivatives``), far below the
-model's own uncertainty. An anchor costs one transfer row (~0.5 ms); a step ~0.1 ms.
+These drop the 1/r and directivity derivatives, which matter: the PDMS force is dominated by
+Re(p* ∇p) = ½ ∇|p|², a small difference of large terms, and the edge elements sit near their
+directivity zero. The anchor therefore also takes the exact p, ∇p, ∇∇p at r0 from
+``pressure_derivatives``; the expansion supplies only the change from r0:
+
+    X(r0 + δ) ≈ X_exact(r0) + [X_exp(δ) − X_exp(0)]     for X = p, ∇p, ∇∇p,
+
+exact at the anchor, with an error that grows about linearly with |δ| (≈ 0.035 % of the
+force per µm near a focus). The anchor is renewed when |δ| > ``reanchor_m`` (50 µm: force
+within 2 % of ``gorkov_force``, tested), when the hologram changes, and when the particle has
+come to (near) rest, slower than ~0.1 mm/s, more than 2 µm from it, so that a held particle
+sits at the propagator's own equilibrium (tested to 5 µm). An anchor costs ~1 ms; a step ~0.15 ms.
 """
 
 from __future__ import annotations
@@ -30,13 +38,20 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from common.acoustics.field import pressure, source_vector, transfer_matrix
+from common.acoustics.field import (
+    pressure,
+    pressure_derivatives,
+    source_vector,
+    transfer_matrix,
+)
 from common.acoustics.geometry import ArrayGeometry
 from common.acoustics.gorkov import Particle, force_from_derivatives
 from common.acoustics.quantise import dequantise
 from common.rig import MediumConfig
 
-REANCHOR_M = 100e-6
+REANCHOR_M = 50e-6
+REFINE_M = 2e-6  # a particle at rest this far from the anchor gets an exact anchor
+AT_REST_M = 1e-7  # moved less than this since the last sample (≈ 0.1 mm/s at 1 kHz): at rest
 
 
 # The six independent Hessian entries in the order the moment matrix holds them.
@@ -45,17 +60,16 @@ _HESS_PAIRS = ((0, 0), (0, 1), (0, 2), (1, 1), (1, 2), (2, 2))
 
 @dataclass
 class _Anchor:
-    """The expansion's cache: valid for one hologram and a ball of radius reanchor_m.
-
-    ``moments`` (N, 10) holds per element [1, k n (3), k² n_a n_b (6, _HESS_PAIRS)], so that
-    p, ∇p and ∇∇p come out of one real (2, N) @ (N, 10) product."""
+    """The expansion's cache: valid for one hologram and a ball of radius reanchor_m."""
 
     origin_m: np.ndarray  # r0 (3,)
-    coeff_re: np.ndarray  # Re c_i (N,), Pa
-    coeff_im: np.ndarray  # Im c_i (N,), Pa
-    kn: np.ndarray  # k n_i (N, 3), rad/m
-    moments: np.ndarray  # (N, 10)
-    work: np.ndarray  # (2, N) scratch: Re and Im of c_i e^{−i k n_i·δ}
+    offsets_m: np.ndarray  # r0 − c_i (N, 3)
+    dist_m: np.ndarray  # |r0 − c_i| (N,)
+    coeff_re: np.ndarray  # Re c_i · |r0 − c_i| (N,), Pa·m
+    coeff_im: np.ndarray  # Im c_i · |r0 − c_i| (N,), Pa·m
+    moments: np.ndarray  # (N, 10) scratch: [1, k n (3), k² n_a n_b (6, _HESS_PAIRS)]
+    work: np.ndarray  # (2, N) scratch: Re and Im of the per-element terms
+    correction: np.ndarray  # (10,) complex: exact − expansion [p, ∇p, ∇∇p (pairs)] at r0
 
 
 @dataclass(frozen=True)
@@ -88,6 +102,7 @@ class AppliedField:
         self.trap_id = 0
         self._q = source_vector(geom, self.phases, self.amplitude_pa_m)
         self._anchor: _Anchor | None = None
+        self._last_x: np.ndarray | None = None
         self.anchors = 0  # how many anchors were computed (a performance counter)
 
     # -- the hologram ----------------------------------------------------------------------
@@ -121,37 +136,60 @@ class AppliedField:
     def _make_anchor(self, x: np.ndarray) -> _Anchor:
         c = transfer_matrix(self.geom, x[None, :])[0] * self._q
         d = x[None, :] - self.geom.centres_m
-        kn = self.geom.wavenumber_rad_m * (d / np.linalg.norm(d, axis=1)[:, None])
-        n_el = kn.shape[0]
+        r = np.sqrt(np.einsum("nc,nc->n", d, d))
+        n_el = r.shape[0]
         moments = np.empty((n_el, 10))
         moments[:, 0] = 1.0
-        moments[:, 1:4] = kn
-        for j, (a, b) in enumerate(_HESS_PAIRS):
-            moments[:, 4 + j] = kn[:, a] * kn[:, b]
-        self.anchors += 1
-        return _Anchor(
-            x.copy(), c.real.copy(), c.imag.copy(), kn, moments, np.empty((2, n_el))
+        a = _Anchor(
+            x.copy(), d, r, c.real * r, c.imag * r, moments, np.empty((2, n_el)),
+            np.zeros(10, dtype=complex),
         )
+        p, g, h = pressure_derivatives(self.geom, self.phases, x[None, :], self.amplitude_pa_m)
+        assert h is not None
+        exact = np.concatenate([p, g[0], [h[0, i, j] for i, j in _HESS_PAIRS]])
+        a.correction = exact - self._expansion(a, np.zeros(3))
+        self.anchors += 1
+        return a
+
+    def _expansion(self, a: _Anchor, delta: np.ndarray) -> np.ndarray:
+        """[p, ∇p, ∇∇p (_HESS_PAIRS)] (10,) complex at r0 + δ from the frozen-directivity
+        terms c_i (r_i0 / r_i) exp(−i k (r_i − r_i0)) (module docstring)."""
+        k = self.geom.wavenumber_rad_m
+        dv = a.offsets_m + delta
+        r = np.sqrt(np.einsum("nc,nc->n", dv, dv))
+        inv_r = 1.0 / r
+        theta = k * (r - a.dist_m)
+        cos, sin = np.cos(theta), np.sin(theta)
+        cr, ci = a.coeff_re * inv_r, a.coeff_im * inv_r
+        w = a.work  # c e^{−iθ} = (cr cos θ + ci sin θ) + i (ci cos θ − cr sin θ)
+        np.multiply(cr, cos, out=w[0])
+        w[0] += ci * sin
+        np.multiply(ci, cos, out=w[1])
+        w[1] -= cr * sin
+        mom = a.moments
+        np.multiply(dv, (k * inv_r)[:, None], out=mom[:, 1:4])  # k n_i
+        for j, (ia, ib) in enumerate(_HESS_PAIRS):
+            np.multiply(mom[:, 1 + ia], mom[:, 1 + ib], out=mom[:, 4 + j])
+        m = w @ mom  # (2, 10)
+        s = m[0] + 1j * m[1]
+        s[1:4] *= -1j  # ∇ e^{−ikr} = −i k n e^{−ikr}
+        s[4:] *= -1.0  # ∇∇ e^{−ikr} ≈ −k² n nᵀ e^{−ikr}
+        return s
 
     def sample(self, x_m: np.ndarray) -> FieldSample:
-        """p, ∇p, ∇∇p at ``x_m`` (3,) from the local expansion (module docstring)."""
+        """p, ∇p, ∇∇p at ``x_m`` (3,) from the cached expansion (module docstring)."""
         x = np.asarray(x_m, dtype=float)
         a = self._anchor
-        if a is None or np.linalg.norm(x - a.origin_m) > self.reanchor_m:
+        dist = np.inf if a is None else float(np.linalg.norm(x - a.origin_m))
+        at_rest = self._last_x is not None and np.linalg.norm(x - self._last_x) < AT_REST_M
+        self._last_x = x.copy()
+        if a is None or dist > self.reanchor_m or (at_rest and dist > REFINE_M):
             a = self._anchor = self._make_anchor(x)
-        theta = a.kn @ (x - a.origin_m)
-        cos, sin = np.cos(theta), np.sin(theta)
-        w = a.work  # c e^{−iθ} = (cr cos θ + ci sin θ) + i (ci cos θ − cr sin θ)
-        np.multiply(a.coeff_re, cos, out=w[0])
-        w[0] += a.coeff_im * sin
-        np.multiply(a.coeff_im, cos, out=w[1])
-        w[1] -= a.coeff_re * sin
-        m = w @ a.moments  # (2, 10)
-        s = m[0] + 1j * m[1]
+        s = self._expansion(a, x - a.origin_m) + a.correction
         hess = np.empty((3, 3), dtype=complex)
         for j, (i, k) in enumerate(_HESS_PAIRS):
-            hess[i, k] = hess[k, i] = -s[4 + j]
-        return FieldSample(complex(s[0]), -1j * s[1:4], hess)
+            hess[i, k] = hess[k, i] = s[4 + j]
+        return FieldSample(complex(s[0]), s[1:4].copy(), hess)
 
     def force_n(self, x_m: np.ndarray, particle: Particle) -> tuple[np.ndarray, float]:
         """Gor'kov radiation force (N, (3,)) on ``particle`` centred at ``x_m`` and |p| (Pa)
