@@ -201,62 +201,69 @@ class FastDetector:
         u0, v0, u1, v1 = box
         d = bg.darkening(frame, v0, v1, u0, u1)
         thr = self._threshold(bg)
-        n, labels, stats, _ = cv2.connectedComponentsWithStats(
-            (d > thr).astype(np.uint8), connectivity=8
-        )
+        mask = (d > thr).astype(np.uint8)
+        # outer contours + a filled mask per object: ~10x cheaper than labelling with stats
+        contours, _ = cv2.findContours(mask, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_SIMPLE)
         tol = self.cfg.size_tolerance
         min_d, max_d = self.prior.min_px * (1 - tol), self.prior.max_px * (1 + tol)
         min_area = 0.5 * math.pi * (min_d / 2) ** 2
         min_mass = self.cfg.min_particle_contrast * math.pi * (self.prior.min_px / 2) ** 2
         floor = max(0.03, 3.0 * bg.noise_rel)
         out = []
-        for k in range(1, n):
-            if stats[k, cv2.CC_STAT_AREA] < min_area:
+        for contour in contours:
+            x0, y0, bw, bh = cv2.boundingRect(contour)
+            if bw * bh < min_area or max(bw, bh) > 2.5 * max_d:
                 continue
-            x0, y0 = stats[k, cv2.CC_STAT_LEFT], stats[k, cv2.CC_STAT_TOP]
-            bw, bh = stats[k, cv2.CC_STAT_WIDTH], stats[k, cv2.CC_STAT_HEIGHT]
-            if max(bw, bh) > 2.5 * max_d:
-                continue
+            own = np.zeros((bh, bw), np.uint8)
+            cv2.drawContours(own, [contour], -1, 1, thickness=-1, offset=(-x0, -y0))
+            own &= mask[y0 : y0 + bh, x0 : x0 + bw]  # holes (a bubble's centre) stay out
+            own_b = own.view(bool)
             sub_d = d[y0 : y0 + bh, x0 : x0 + bw]
-            own = labels[y0 : y0 + bh, x0 : x0 + bw] == k
-            plateau = float(np.percentile(sub_d[own], 90))
-            half_mask = own & (sub_d > 0.5 * plateau)
-            m = cv2.moments(half_mask.astype(np.uint8), binaryImage=True)
+            vals = sub_d[own_b]
+            if vals.size < min_area:
+                continue
+            k90 = int(0.9 * (vals.size - 1))
+            plateau = float(np.partition(vals, k90)[k90])
+            half_mask = (own_b & (sub_d > 0.5 * plateau)).view(np.uint8)
+            m = cv2.moments(half_mask, binaryImage=True)
             if m["m00"] < 1:
                 continue
             diameter = 2.0 * math.sqrt(m["m00"] / math.pi)
             if not (min_d <= diameter <= max_d):
                 continue
-            ys, xs = np.nonzero(half_mask)
-            box_w, box_h = xs.max() - xs.min() + 1, ys.max() - ys.min() + 1
+            _, _, box_w, box_h = cv2.boundingRect(half_mask)
             fill = m["m00"] / (math.pi / 4 * box_w * box_h)
             mu20, mu02, mu11 = m["mu20"] / m["m00"], m["mu02"] / m["m00"], m["mu11"] / m["m00"]
             spread = math.hypot(0.5 * (mu20 - mu02), mu11)
             lam1, lam2 = 0.5 * (mu20 + mu02) + spread, 0.5 * (mu20 + mu02) - spread
             aspect = math.sqrt(lam1 / max(lam2, 1e-9))
+            if fill < self.cfg.min_fill or aspect > self.cfg.max_aspect:
+                continue
             cu = x0 + m["m10"] / m["m00"]
             cv = y0 + m["m01"] / m["m00"]
             ci, cj = round(cv) - y0, round(cu) - x0
             centre = float(sub_d[max(ci - 1, 0) : ci + 2, max(cj - 1, 0) : cj + 2].mean())
-            if fill < self.cfg.min_fill or aspect > self.cfg.max_aspect:
-                continue
             if centre < self.cfg.min_centre_fraction * plateau:
                 continue
-            # sub-pixel centroid of the floored shadow, window centred on the estimate
+            # sub-pixel centroid of the floored shadow, window centred on the estimate;
+            # pixels of other objects above the threshold do not count
+            others = mask.copy()
+            others[y0 : y0 + bh, x0 : x0 + bw] &= 1 - own
             reach_u = 0.5 * box_w + max(4.0, 0.15 * diameter)
             reach_v = 0.5 * box_h + max(4.0, 0.15 * diameter)
-            others = (labels > 0) & (labels != k)
+            total, count = 0.0, 0
             for _ in range(2):
                 a0, a1 = max(round(cu - reach_u), 0), min(round(cu + reach_u) + 1, u1 - u0)
                 b0, b1 = max(round(cv - reach_v), 0), min(round(cv + reach_v) + 1, v1 - v0)
-                wgt = d[b0:b1, a0:a1] - floor
-                wgt[(wgt < 0) | others[b0:b1, a0:a1]] = 0.0
-                total = float(wgt.sum())
+                wgt = np.maximum(d[b0:b1, a0:a1] - floor, 0.0)
+                np.putmask(wgt, others[b0:b1, a0:a1], 0.0)
+                mw = cv2.moments(wgt)
+                total = mw["m00"]
                 if total <= 0:
                     break
-                cu = a0 + float((wgt.sum(axis=0) * np.arange(a1 - a0)).sum()) / total
-                cv = b0 + float((wgt.sum(axis=1) * np.arange(b1 - b0)).sum()) / total
-            mass = total + floor * float(np.count_nonzero(wgt))
+                cu, cv = a0 + mw["m10"] / total, b0 + mw["m01"] / total
+                count = cv2.countNonZero(wgt)
+            mass = total + floor * count
             if mass < min_mass:
                 continue
             conf = (
