@@ -246,3 +246,46 @@ def test_message_round_trip_and_rig_check() -> None:
     assert back.default_model == "projective"
     with pytest.raises(CalibrationError, match="field 'rig' = 'sim'"):
         from_message(msg, "other")
+
+
+# ---------------------------------------------------------------------------------------
+# The calibration tool's procedure on the in-process twin (tools/calibrate.py)
+
+
+def test_scan_finds_the_pressure_maximum_of_a_focus() -> None:
+    """The coarse-to-fine scan brings the needle tip to the focus's pressure maximum, which
+    the propagator predicts: within 20 µm axially and 5 µm laterally, noise-free readings."""
+    from tools.calibrate import ScanConfig, SyntheticBackend, beam_frame, find_peak, predicted_peak
+
+    backend = SyntheticBackend(RIG, tip_noise_px=0.0)
+    backend.twin.hydrophone.noise_rel = 0.0
+    focus = np.array([0.031, 0.014, 0.036])  # off-centre: the peak sits above the focus
+    backend.focus(focus, trap_id=1)
+    peak = predicted_peak(backend.geom, focus)
+    assert 5e-6 < peak[2] - focus[2] < 150e-6
+    # Start 0.5 mm off, as a misaligned stage would.
+    stage, reads = find_peak(backend.read, peak + np.array([3e-4, -3e-4, 4e-4]), ScanConfig(),
+                             beam_frame(backend.geom, focus))
+    backend.read(stage)
+    err = backend.true_tip_m() - peak
+    assert np.all(np.abs(err[:2]) < 5e-6) and abs(err[2]) < 20e-6, err
+    assert reads < 400
+
+
+def test_synthetic_calibration_run_localises_held_out_points() -> None:
+    """The whole procedure on the twin (12 fitted + 4 held-out points, 0.3 px tip noise):
+    the held-out localisation error of the projective model is below 40 µm, J is near the
+    paper's (the simulated optics are built about it)."""
+    from tools.calibrate import ScanConfig, SyntheticBackend, run_calibration
+
+    backend = SyntheticBackend(RIG, tip_noise_px=0.3, seed=3)
+    logs = []
+    cal, _ = run_calibration(RIG, backend, n_points=12, holdout=4,
+                             scan=ScanConfig(fine_points_per_axis=4),
+                             progress=lambda log, total: logs.append((log.index, total)))
+    assert logs[-1] == (15, 16)
+    assert cal.holdout_m["projective"]["n"] == 4
+    assert cal.holdout_m["projective"]["rms"] < 40e-6
+    J = cal.jacobian.jacobian_px_per_m
+    prior = np.array(RIG.calibration_prior.jacobian_px_per_m)
+    assert np.max(np.abs(J - prior)) < 1500.0  # px/m: 0.0015 px/µm

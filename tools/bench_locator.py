@@ -148,6 +148,8 @@ def main(argv: list[str]) -> int:
     p.add_argument("--trials", type=int, default=20, help="falling particles")
     p.add_argument("--horizon-s", type=float, default=0.150)
     p.add_argument("--seed", type=int, default=7)
+    p.add_argument("--calibration", help="also evaluate this calibration file (e.g. the output "
+                   "of python -m tools.calibrate)")
     args = p.parse_args(argv)
 
     rig = load_rig()
@@ -165,6 +167,13 @@ def main(argv: list[str]) -> int:
         "jacobian (Eq. 1-2)": cal.model("jacobian"),
         "projective (DLT)": cal.model("projective"),
     }
+    if args.calibration:
+        from common.calibration import load_calibration
+
+        filed = load_calibration(args.calibration, rig)
+        for name in ("jacobian", "projective"):
+            if (filed.jacobian if name == "jacobian" else filed.projective) is not None:
+                models[f"file: {name}"] = filed.model(name)
     loc_results = {name: localisation(mod, cams, xyz, args.noise_px, rng)
                    for name, mod in models.items()}
     pred_results = {

@@ -300,8 +300,10 @@ class LoopBackend:
         self._stop = threading.Event()
         self._beat = threading.Thread(target=self._heartbeats, daemon=True)
         self._beat.start()
-        self._reading = getattr(m, "HydrophoneReading", None)
-        if self._reading is None:
+        from services.simulator.client import SimulatorClient
+
+        self.sim = SimulatorClient(self.session, self.keys, timeout_s)
+        if getattr(m, "HydrophoneReading", None) is None:
             raise CalibrationError(
                 "common.messages has no HydrophoneReading message: the simulator's hydrophone "
                 "queryable cannot be read yet"
@@ -337,16 +339,6 @@ class LoopBackend:
             self.beat_pub.put(payload, encoding=enc)
 
     # -- helpers ---------------------------------------------------------------------------
-    def _query(self, key: str, params: str, expected: type) -> Any:
-        selector = f"{key}?{params}" if params else key
-        for reply in self.session.get(selector, timeout=self.timeout_s):
-            if reply.ok is not None:
-                return m.decode(reply.ok.payload.to_bytes(), reply.ok.encoding, expected)
-            raise CalibrationError(
-                f"query {selector}: {reply.err.payload.to_bytes().decode(errors='replace')}"
-            )
-        raise CalibrationError(f"query {selector}: no reply within {self.timeout_s} s")
-
     def _frames_after(self, t_ns: int) -> dict[str, m.CameraFrame]:
         """The next frame of each camera captured after ``t_ns``."""
         deadline = time.monotonic() + self.timeout_s
@@ -367,8 +359,7 @@ class LoopBackend:
         """Background of each camera with the needle out of the tank (the detector needs it)."""
         from services.camera.vision.background import BackgroundModel
 
-        hkey = self.keys.topic("simulator", "hydrophone")
-        self._query(hkey, "remove=1", self._reading)
+        self._hydrophone(remove=True)
         images: dict[str, list[np.ndarray]] = {"H": [], "V": []}
         t = time.time_ns()
         for _ in range(4):
@@ -401,11 +392,16 @@ class LoopBackend:
         # The simulator applies the boards' ArrayState at its next physics step.
         time.sleep(0.02)
 
+    def _hydrophone(self, stage_m: np.ndarray | None = None, remove: bool = False) -> Any:
+        from services.simulator.client import SimulatorError
+
+        try:
+            return self.sim.hydrophone(None if stage_m is None else list(stage_m), remove)
+        except (SimulatorError, m.MessageError) as exc:
+            raise CalibrationError(f"hydrophone: {exc}") from exc
+
     def read(self, stage_m: np.ndarray) -> float:
-        x, y, z = (float(v) for v in stage_m)
-        r = self._query(self.keys.topic("simulator", "hydrophone"), f"x={x!r};y={y!r};z={z!r}",
-                        self._reading)
-        return float(r.pressure_pa)
+        return float(self._hydrophone(stage_m).pressure_pa)
 
     def tip_pixels(self) -> np.ndarray | None:
         from services.camera.vision.needle import detect_needle_tip
