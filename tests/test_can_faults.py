@@ -44,7 +44,7 @@ faults_strategy = st.builds(
        max_size=4), seed=st.integers(0, 2**31))
 def test_no_partial_or_corrupted_commit(faults: FaultConfig, fd: bool, bits: list[int],
                                         seed: int) -> None:
-    core, link, sender = rig(faults, fd=fd, max_retries=3)
+    _core, link, sender = rig(faults, fd=fd, max_retries=3)
     rng = np.random.default_rng(seed)
     sent: dict[int, np.ndarray] = {}
     results = []
@@ -70,7 +70,7 @@ def test_no_partial_or_corrupted_commit(faults: FaultConfig, fd: bool, bits: lis
 
 
 def test_clean_bus_commits_every_hologram_without_retries() -> None:
-    core, link, sender = rig(FaultConfig())
+    core, _link, sender = rig(FaultConfig())
     for bits in (8, 4, 6):
         levels = np.full((TILING.ny, TILING.nx), (1 << bits) - 1, np.uint16)
         res = sender.apply(levels, bits)
@@ -80,7 +80,7 @@ def test_clean_bus_commits_every_hologram_without_retries() -> None:
 
 
 def test_dead_board_gives_a_clear_error_and_the_array_keeps_the_old_hologram() -> None:
-    core, link, sender = rig(FaultConfig(), max_retries=2)
+    core, _link, sender = rig(FaultConfig(), max_retries=2)
     first = np.full((TILING.ny, TILING.nx), 7, np.uint16)
     assert sender.apply(first, 8).ok
     core.live = [b for b in core.boards if b.index != 1]  # board 1 dies now

@@ -34,8 +34,35 @@ class CanRig:
         rig.wait_subscribers(self.key)
 
     def send(self, holo: m.Hologram) -> tuple[m.Applied, m.ArrayState | None]:
+        """Publish ``holo``; its Applied and (when committed) its ArrayState, skipping reports
+        of anything else (e.g. a watchdog switch-off while an emulator restarts)."""
         self.rig.put(self.key, holo)
-        applied = get_queue(self.applied, 10, "Applied")
+        applied = self.next(self.applied, lambda a: a.trap_id == holo.trap_id, "Applied")
+        if not applied.ok:
+            return applied, None
+        state = self.next(self.array, lambda s: s.trap_id == holo.trap_id, "ArrayState")
+        return applied, state
+
+    @staticmethod
+    def next(q: queue.Queue, match, what: str):
+        deadline = time.monotonic() + 10.0
+        while True:
+            item = get_queue(q, max(0.01, deadline - time.monotonic()), what)
+            if match(item):
+                return item
+
+    def warm_up(self) -> None:
+        """Send until the emulator's hologram subscription is matched (it names the trap id
+        of the state it publishes from the holograms it has heard)."""
+        for trap_id in range(10_000, 10_050):
+            _, state = self.send_any(hologram(trap_id, np.zeros((50, 50), np.uint16)))
+            if state is not None and state.trap_id == trap_id:
+                return
+        raise TimeoutError("the emulator never named a trap id")
+
+    def send_any(self, holo: m.Hologram) -> tuple[m.Applied, m.ArrayState | None]:
+        self.rig.put(self.key, holo)
+        applied = self.next(self.applied, lambda a: a.trap_id == holo.trap_id, "Applied")
         state = get_queue(self.array, 10, "ArrayState") if applied.ok else None
         return applied, state
 
@@ -56,7 +83,9 @@ def can_rig() -> Iterator[CanRig]:
         rig.start("fpga_emulator", "--set", f"bus.port={port}", "--set", "faults.drop_rate=0.0")
         rig.start("gateway", "--set", f"bus.port={port}", "--set", "watchdog.timeout_s=1.5",
                   "--set", "watchdog.action=off")
-        yield CanRig(rig, port)
+        can_rig = CanRig(rig, port)
+        can_rig.warm_up()
+        yield can_rig
 
 
 def test_hologram_arrives_bit_exact(can_rig: CanRig) -> None:
@@ -149,8 +178,9 @@ def test_watchdog_switches_the_array_off(can_rig: CanRig) -> None:
     emu.stop()
     rig.start("fpga_emulator", "--set", f"bus.port={can_rig.port}")
     can_rig.drain()
+    can_rig.warm_up()
     applied, state = can_rig.send(hologram(300, np.full((50, 50), 9, np.uint16)))
     assert applied.ok and state.enabled
-    off = get_queue(can_rig.array, 10, "ArrayState after the watchdog")  # 1.5 s of silence
+    off = can_rig.next(can_rig.array, lambda s: not s.enabled, "ArrayState after the watchdog")
     assert not off.enabled and np.array_equal(off.levels, state.levels)
     assert rig.status("gateway").counters["watchdog_trips"] >= 1

@@ -88,6 +88,7 @@ class TransferResult:
     retries: int = 0
     superseded: bool = False
     error: str = ""
+    notes: list[str] = field(default_factory=list)  # why each retry was needed
 
 
 class _FailedError(Exception):
@@ -260,6 +261,9 @@ class Sender:
                     + "; ".join(f"board {b}: {why}" for b, why in problems.items())
                 )
             res.retries += 1
+            res.notes.append(
+                "buffers: " + "; ".join(f"board {b}: {w}" for b, w in problems.items())
+            )
             todo = set(problems)
 
     def _commit(self, res: TransferResult, seq: int, enable: bool, crcs: list[int]) -> None:
@@ -290,6 +294,7 @@ class Sender:
                     + "; ".join(f"board {b}: {why}" for b, why in problems.items())
                 )
             res.retries += 1
+            res.notes.append("commit: " + "; ".join(f"board {b}: {w}" for b, w in problems.items()))
 
     # -- outputs only ---------------------------------------------------------------------------
     def set_output(self, enable: bool) -> TransferResult:

@@ -61,7 +61,7 @@ class FpgaEmulator(Service):
         self._trap_ids: OrderedDict[int, int] = OrderedDict()
         self._trap_lock = threading.Lock()
         self.subscribe(self.keys.topic("hologram", Topic.PHASES), m.Hologram, self.on_hologram)
-        self.link: BusLink | None = None
+        self.link: BusLink | None = self._connect()  # before liveliness: "alive" = on the bus
         self.last_state: dict[str, Any] = {}
         self.arrivals: dict[int, int] = {}
         self._spawn(self.serve, "can-emulator")

@@ -94,6 +94,7 @@ class Gateway(Service):
         self.watchdog_armed = False  # armed by the first hologram or heartbeat
         self.committed_any = False
         self.last_result: dict[str, Any] = {}
+        self._connect()  # before liveliness: "alive" means on the bus (or retrying, see status)
         self.subscribe(self.keys.topic("hologram", Topic.PHASES), m.Hologram, self.on_hologram)
         self.subscribe(self.keys.topic("controller", Topic.HEARTBEAT), m.Heartbeat,
                        self.on_heartbeat)
@@ -214,6 +215,8 @@ class Gateway(Service):
             trace = trace.stamped("gateway", rx_ns).stamped("can_tx", t_start)
             if res.ok:
                 trace = trace.stamped("commit", t_commit)
+        if res.notes:
+            self.log.info("seq %d: %d retries: %s", res.seq, res.retries, " | ".join(res.notes))
         if res.ok:
             self.count("applied")
             self.committed_any = self.committed_any or res.enabled
