@@ -14,7 +14,8 @@ H (M, N) the propagator from elements to the M target points (:func:`transfer_ma
    time budget is spent;
 6. the phase-only step spoils the nulls, so they are polished at the end by alternating
    projections between {H_n q = 0} and {|q_i| = A} (a few tens of cheap steps, until the
-   nulls are below 1 % of the mean focus or 1.5 × the time budget is spent).
+   nulls are below 1 % of the mean focus or the time budget is spent; the iterations of
+   steps 2-5 stop at 70 % of the budget to leave room for this).
 
 The returned :class:`SolveInfo` says how deep the nulls are.
 """
@@ -31,6 +32,7 @@ from common.acoustics.field import transfer_matrix
 from common.acoustics.geometry import ArrayGeometry
 
 _POLISH_STEPS = 30
+_ITERATE_SHARE = 0.7  # share of the time budget for the IBP iterations; the rest polishes nulls
 
 
 @dataclass(frozen=True)
@@ -66,7 +68,8 @@ def iterative_backpropagation(
 ) -> tuple[np.ndarray, SolveInfo]:
     """Phases (N,) rad that put relative amplitudes ``amplitudes`` at ``foci_m`` (F, 3) m and
     (approximately) zero pressure at ``nulls_m`` (Z, 3) m, within ``iterations`` and
-    ``time_budget_s`` (whichever ends first; at least one iteration runs)."""
+    ``time_budget_s`` (whichever ends first; at least one iteration runs). The budget covers
+    the whole call, propagator set-up included, give or take one step (~0.1 ms)."""
     t0 = time.perf_counter()
     foci = _as_points("foci_m", foci_m, allow_empty=False)
     nulls = _as_points("nulls_m", [] if nulls_m is None else nulls_m, allow_empty=True)
@@ -118,7 +121,7 @@ def iterative_backpropagation(
         weights = weights * (np.mean(rel) / rel)
         q = unit(project_nulls(np.einsum("nm,m->n", hh, weights * amp * p / mag)))
         done += 1
-        if time.perf_counter() - t0 >= time_budget_s:
+        if time.perf_counter() - t0 >= _ITERATE_SHARE * time_budget_s:
             break
     # Polish the nulls by alternating projections between {H_n q = 0} and {|q_i| = 1}
     # (each step costs ~N·Z; stops at 1 % of the mean focus or at the time budget).
@@ -126,7 +129,7 @@ def iterative_backpropagation(
         if np.max(np.abs(fwd(hn, q))) <= 0.01 * np.mean(np.abs(fwd(h, q))):
             break
         q = unit(project_nulls(q))
-        if time.perf_counter() - t0 >= 1.5 * time_budget_s:
+        if time.perf_counter() - t0 >= time_budget_s:
             break
     phases = np.mod(np.angle(q), 2.0 * math.pi)
     a = geom.source_pa_m

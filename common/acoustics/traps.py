@@ -20,7 +20,7 @@ Kinds (``TRAP_KINDS``) and their parameters (all optional; unknown ones are refu
 - ``ib``: iterative backpropagation (:mod:`common.acoustics.solver`) for foci and nulls given
   as offsets from P (m). Params: ``foci_m`` (default: the six octahedron vertices of
   ``diameter_m``, default 2.4 mm), ``amplitudes``, ``nulls_m`` (default [[0, 0, 0]]),
-  ``iterations`` (30), ``time_budget_s`` (0.005).
+  ``iterations`` (20), ``time_budget_s`` (0.005).
 """
 
 from __future__ import annotations
@@ -33,6 +33,7 @@ from typing import Any
 
 import numpy as np
 
+from common.acoustics.fastmath import atan2_fast, wrap_phase
 from common.acoustics.geometry import ArrayGeometry
 from common.acoustics.solver import iterative_backpropagation
 
@@ -123,11 +124,30 @@ def _points(kind: str, name: str, value: Any, allow_empty: bool) -> np.ndarray:
     return a
 
 
+@lru_cache(maxsize=8)
+def _centre_columns(geom: ArrayGeometry) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Contiguous x, y, z columns of the element centres (m), cached per geometry."""
+    c = geom.centres_m
+    return (
+        np.ascontiguousarray(c[:, 0]),
+        np.ascontiguousarray(c[:, 1]),
+        np.ascontiguousarray(c[:, 2]),
+    )
+
+
+def _distances(
+    geom: ArrayGeometry, tx: np.ndarray | float, ty: np.ndarray | float, tz: np.ndarray | float
+) -> np.ndarray:
+    """|c_i − t_i| (N,) m for per-element (or common) target coordinates."""
+    cx, cy, cz = _centre_columns(geom)
+    dx, dy, dz = cx - tx, cy - ty, cz - tz
+    return np.sqrt(dx * dx + dy * dy + dz * dz)
+
+
 def focus_phases(geom: ArrayGeometry, point_m: np.ndarray) -> np.ndarray:
     """Eq. 3: φ_i = 2π − mod(−k d_i, 2π), which equals (k d_i) mod 2π; rad in [0, 2π)."""
-    d = geom.centres_m - point_m
-    dist = np.sqrt(np.einsum("nc,nc->n", d, d))
-    return np.mod(geom.wavenumber_rad_m * dist, TWO_PI)
+    dist = _distances(geom, float(point_m[0]), float(point_m[1]), float(point_m[2]))
+    return wrap_phase(geom.wavenumber_rad_m * dist)
 
 
 @lru_cache(maxsize=8)
@@ -155,10 +175,10 @@ def octahedron_phases(
     """Spatially multiplexed octahedral trap: φ_i = (k |c_i − V_g(i)| + δ_g(i)) mod 2π (Eq. 3
     per group plus the group's phase offset)."""
     groups = octahedron_groups(geom)
-    targets = octahedron_vertices(position_m, diameter_m)[groups]
-    d = geom.centres_m - targets
-    dist = np.sqrt(np.einsum("nc,nc->n", d, d))
-    return np.mod(geom.wavenumber_rad_m * dist + np.asarray(offsets_rad)[groups], TWO_PI)
+    v = octahedron_vertices(position_m, diameter_m)
+    dist = _distances(geom, v[groups, 0], v[groups, 1], v[groups, 2])
+    offsets = np.asarray(offsets_rad, dtype=float)[groups]
+    return wrap_phase(geom.wavenumber_rad_m * dist + offsets)
 
 
 def synthesize(
@@ -200,16 +220,16 @@ def synthesize(
             raise TrapError(f"trap 'vortex': parameter 'charge' = {charge!r}: non-zero integer")
         if abs(charge) > 16:
             raise TrapError(f"trap 'vortex': parameter 'charge' = {charge!r}: |charge| ≤ 16")
-        c = geom.centres_m
-        helix = charge * np.arctan2(c[:, 1] - pos[1], c[:, 0] - pos[0])
-        return np.mod(focus_phases(geom, pos) + helix, TWO_PI)
+        cx, cy, _ = _centre_columns(geom)
+        helix = charge * atan2_fast(cy - pos[1], cx - pos[0])
+        return wrap_phase(focus_phases(geom, pos) + helix)
     if kind == "twin":
         axis = prm.get("axis", "x")
         if axis not in ("x", "y"):
             raise TrapError(f"trap 'twin': parameter 'axis' = {axis!r}: must be x or y")
         a = 0 if axis == "x" else 1
-        half = geom.centres_m[:, a] > pos[a]
-        return np.mod(focus_phases(geom, pos) + np.pi * half, TWO_PI)
+        half = _centre_columns(geom)[a] > pos[a]
+        return wrap_phase(focus_phases(geom, pos) + np.pi * half)
     # kind == "ib"
     diameter = _number(
         kind, "diameter_m", prm.get("diameter_m", PAPER_OCTAHEDRON_DIAMETER_M), 2e-4, 1e-2
@@ -228,7 +248,7 @@ def synthesize(
                 f"trap 'ib': parameter 'amplitudes' = {raw!r}: need {foci.shape[0]} numbers"
             )
         amplitudes = np.array([_number(kind, "amplitudes", v, 1e-6, 1e6) for v in raw])
-    iterations = prm.get("iterations", 30)
+    iterations = prm.get("iterations", 20)
     if (
         isinstance(iterations, bool)
         or not isinstance(iterations, int)
