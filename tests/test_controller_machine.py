@@ -229,7 +229,7 @@ def test_confirmed_only_in_the_zone_of_the_applied_trap_and_at_rest():
     assert mc.state == HOLDING and "at rest for 0.53 s" in mc.reason
     # a particle leaving the zone while held is lost and retried
     zone = ControllerConfig().zone_radius_octahedron_m
-    out = mc.particle(pstate(19, trap + vec(0, 0, -1.5 * zone)), now(19))
+    out = mc.particle(pstate(19, trap + vec(0, 0, -2 * zone)), now(19))
     assert [s.state for s in out.states] == [LOST, ACQUIRING]
     assert "left the trapping zone while held" in out.states[0].reason
     assert [t.kind for t in out.traps] == ["off"]
@@ -346,7 +346,59 @@ def test_closest_approach_of_a_ray():
 def test_intercept_miss_in_the_machine_is_a_lost_placement():
     mc = machine(max_replans=0)
     arm(mc, strategy="intercept")
-    acquire(mc)
+    (cmd,) = acquire(mc)
+    # until its trap is applied, the intercept strategy does not judge the path
     out = mc.prediction(pred(4, CENTRE + vec(0.003, 0, 0)), now(4))
+    assert out.states == [] and out.traps == []
+    apply(mc, cmd, now(4))
+    out = mc.prediction(pred(5, CENTRE + vec(0.003, 0, 0)), now(5))
     assert [s.state for s in out.states] == [LOST, ACQUIRING]
     assert "misses the trap" in out.states[0].reason
+
+
+def confirming(mc: TrappingMachine, material: str = "positive") -> m.TrapCommand:
+    """Arm, acquire, apply the first trap and bring the particle into its zone."""
+    arm(mc, material)
+    (cmd,) = acquire(mc)
+    apply(mc, cmd, now(4))
+    mc.particle(pstate(4, cmd.position_m, (0, 0, 0)), now(4))
+    assert mc.state == CONFIRMING
+    return cmd
+
+
+def test_zone_exit_has_hysteresis():
+    mc = machine(servo=False, leave_factor=1.5)
+    cmd = confirming(mc)
+    zone = ControllerConfig().zone_radius_octahedron_m
+    mc.particle(pstate(5, cmd.position_m + vec(1.3 * zone, 0, 0), (0, 0, 0)), now(5))
+    assert mc.state == CONFIRMING  # outside the zone, inside 1.5 × the zone: still in
+    mc.particle(pstate(6, cmd.position_m + vec(1.6 * zone, 0, 0), (0, 0, 0)), now(6))
+    assert mc.state == ACQUIRING and "left the trapping zone" in mc.reason
+
+
+def test_hold_servo_follows_a_drifting_particle():
+    mc = machine(servo=True, servo_gain=0.5, servo_deadband_m=1e-4, servo_sag_m=-3e-4,
+                 servo_period_s=0.1)
+    cmd = confirming(mc)
+    trap = cmd.position_m
+    # at the expected sag below the centre: inside the dead band, no move
+    assert mc.particle(pstate(5, trap + vec(0, 0, -3e-4), (0, 0, 0)), now(5)).traps == []
+    # drifted 0.4 mm sideways: the trap moves by gain × (p − (T + sag e_z))
+    p = trap + vec(4e-4, 0, -3e-4)
+    (move,) = mc.particle(pstate(6, p, (0, 0, 0)), now(6)).traps
+    np.testing.assert_allclose(move.position_m, trap + 0.5 * (p - (trap + vec(0, 0, -3e-4))))
+    assert move.kind == "octahedron" and move.trace.stamps[-1].stage == "controller"
+    # not again before that move is applied ...
+    assert mc.particle(pstate(7, p, (0, 0, 0)), now(7)).traps == []
+    apply(mc, move, now(7))
+    # ... then again (the zone is now around the moved trap)
+    (again,) = mc.particle(pstate(8, p, (0, 0, 0)), now(8)).traps
+    assert again.trap_id == move.trap_id + 1
+    assert mc.details()["servo_moves"] == 2
+
+
+def test_no_servo_for_a_focus():
+    mc = machine(servo=True)
+    cmd = confirming(mc, "negative")
+    out = mc.particle(pstate(5, cmd.position_m + vec(0, 0, 0.002), (0, 0, 0)), now(5))
+    assert out.traps == [] and mc.state == CONFIRMING

@@ -33,6 +33,11 @@ class ControllerConfig:
         "intercept_lead_s": (0.0, 5.0),
         "replan_fraction": (0.0, 10.0),
         "max_replans": (0, 1000),
+        "leave_factor": (1.0, 10.0),
+        "servo_gain": (0.0, 1.0),
+        "servo_deadband_m": (0.0, 0.01),
+        "servo_sag_m": (-0.01, 0.01),
+        "servo_period_s": (0.0, 10.0),
     }
 
     strategy: str = "intercept"  # default placement strategy ("paper" or "intercept")
@@ -42,6 +47,8 @@ class ControllerConfig:
     # focus where radiation force balances streaming (Table I), so its zone is larger.
     zone_radius_octahedron_m: float = 0.0012
     zone_radius_focus_m: float = 0.0035
+    # Hysteresis: a particle in the zone is only "out" beyond leave_factor × the zone radius.
+    leave_factor: float = 1.5
     rest_speed_m_s: float = 0.001  # "at rest": estimated speed below this (m/s)
     confirm_s: float = 0.5  # in the zone and at rest this long → holding (s)
     lost_after_s: float = 0.6  # no particle state this long while trapping → lost (s)
@@ -63,6 +70,16 @@ class ControllerConfig:
     intercept_lead_s: float = 0.1
     replan_fraction: float = 0.5
     max_replans: int = 3
+    # Hold servo (octahedral traps, any strategy): while confirming/holding, move the trap so
+    # that the particle sits at its expected equilibrium servo_sag_m below the trap centre
+    # (gravity sag; the Gor'kov equilibrium of the octahedron is 0.2-0.4 mm below it). The
+    # move is servo_gain × the error beyond servo_deadband_m, at most every servo_period_s and
+    # only once the previous move is applied. It counters slow lateral drift out of a weak well.
+    servo: bool = True
+    servo_gain: float = 0.5
+    servo_deadband_m: float = 1.0e-4
+    servo_sag_m: float = -3.0e-4
+    servo_period_s: float = 0.1
 
     def zone_radius_m(self, kind: str) -> float:
         """The trapping zone radius of a trap kind (m)."""

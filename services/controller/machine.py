@@ -39,6 +39,7 @@ from services.controller.strategy import (
     Strategy,
     clamp_to_workspace,
     make_strategy,
+    servo_target,
 )
 
 STAGE = "controller"  # the stamp the timing service measures t_trans from
@@ -133,6 +134,8 @@ class TrappingMachine:
         self.last_refusal = ""
         self.last_note = ""
         self.clamps = 0
+        self.servo_moves = 0
+        self.last_servo_ns = 0
         self.t_changed_ns = 0
 
     # -- views --------------------------------------------------------------------------
@@ -167,7 +170,7 @@ class TrappingMachine:
             "streak": self.streak, "trap": trap(self.current), "applied": trap(self.applied),
             "dependencies": dict(self.deps), "heartbeat": self.heartbeat_enabled,
             "last_refusal": self.last_refusal, "last_note": self.last_note,
-            "clamped_targets": self.clamps,
+            "clamped_targets": self.clamps, "servo_moves": self.servo_moves,
         }
 
     # -- helpers ------------------------------------------------------------------------
@@ -240,6 +243,12 @@ class TrappingMachine:
         if t is None or t.trap_id < self.placement_first_id or t.kind == "off":
             return None
         return t
+
+    def _settled(self) -> bool:
+        """The last trap commanded in this placement is the one applied (or none yet)."""
+        return self.current is None or (
+            self.applied is not None and self.applied.trap_id == self.current.trap_id
+        )
 
     def _fault(self, why: str, now_ns: int, out: Output) -> None:
         if self._off_path_up():
@@ -358,6 +367,7 @@ class TrappingMachine:
         if trap is None:
             return
         radius = self.cfg.zone_radius_m(trap.kind)
+        leave = radius * self.cfg.leave_factor
         dist = float(np.linalg.norm(st.position_m - trap.position_m))
         speed = float(np.linalg.norm(st.velocity_m_s))
         inside = dist <= radius
@@ -367,11 +377,12 @@ class TrappingMachine:
                 self._go(CONFIRMING, f"particle {_mm(dist)} from trap {trap.trap_id} (zone "
                                      f"{_mm(radius)})", now_ns, out)
             return
-        if not inside:
+        if dist > leave:
             where = "while held" if self.state == HOLDING else "while confirming"
             self._lose(f"particle left the trapping zone {where}: {_mm(dist)} from trap "
-                       f"{trap.trap_id} > {_mm(radius)}", now_ns, out)
+                       f"{trap.trap_id} > {_mm(leave)}", now_ns, out)
             return
+        self._servo(st, trap, now_ns, out)
         if self.state == CONFIRMING:
             if speed >= self.cfg.rest_speed_m_s:
                 self.zone_since_ns = None
@@ -383,12 +394,32 @@ class TrappingMachine:
                 self._go(HOLDING, f"held: in the zone ({_mm(dist)} from trap {trap.trap_id}) "
                                   f"and at rest for {rest_s:.2f} s", now_ns, out)
 
+    def _servo(self, st: m.ParticleState, trap: PlacedTrap, now_ns: int, out: Output) -> None:
+        """Hold servo for octahedral traps (see :func:`servo_target`)."""
+        if not self.cfg.servo or trap.kind != "octahedron" or not self._settled():
+            return
+        if (now_ns - self.last_servo_ns) * 1e-9 < self.cfg.servo_period_s:
+            return
+        target = servo_target(trap.position_m, st.position_m, self.cfg)
+        if target is None:
+            return
+        pos, clamped = clamp_to_workspace(self.rig, target)
+        if clamped:
+            self.clamps += 1
+            out.notes.append(f"servo target clamped into the workspace: {_mm(target)}")
+        self.last_servo_ns = now_ns
+        self.servo_moves += 1
+        self.current = self._command(trap.kind, pos, st.trace.stamped(STAGE), out)
+
     def prediction(self, pred: m.Prediction, now_ns: int) -> Output:
         """A Prediction from the locator: the strategy places the trap while placing."""
         out = Output()
         self.latest_prediction = pred
-        if self.state == PLACING and pred.trace.trigger_id > self.used_trigger:
-            self._decide(pred, now_ns, out)
+        if self.state != PLACING or pred.trace.trigger_id <= self.used_trigger:
+            return out
+        if self.strategy.waits_for_applied and not self._settled():
+            return out
+        self._decide(pred, now_ns, out)
         return out
 
     def applied_event(self, ev: m.Applied, now_ns: int) -> Output:

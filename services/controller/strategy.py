@@ -87,10 +87,30 @@ def closest_approach_m(start_m: np.ndarray, velocity_m_s: np.ndarray, point_m: n
     return float(np.linalg.norm(rel - velocity_m_s * tau))
 
 
+def servo_target(
+    trap_m: np.ndarray, particle_m: np.ndarray, cfg: ControllerConfig
+) -> np.ndarray | None:
+    """The hold servo's next trap position (m), or None inside the dead band.
+
+    The error is e = p − (T + s e_z): the particle p against the trap centre T shifted by the
+    expected gravity sag s (``servo_sag_m``, negative: below). Beyond ``servo_deadband_m`` the
+    trap moves by ``servo_gain`` × e, so a particle drifting out of a weak well is followed
+    and re-centred (a proportional loop; with the loop's ≈ 0.2 s latency a gain ≤ 0.5 at
+    ≤ 10 moves/s stays well damped)."""
+    sag = np.array([0.0, 0.0, cfg.servo_sag_m])
+    e = np.asarray(particle_m, float) - (np.asarray(trap_m, float) + sag)
+    if float(np.linalg.norm(e)) <= cfg.servo_deadband_m:
+        return None
+    return np.asarray(trap_m, float) + cfg.servo_gain * e
+
+
 class Strategy:
     """Base: one placement attempt at a time; :meth:`reset` starts a new attempt."""
 
     name = "base"
+    # Decide again only once the last placed trap is applied (a re-plan needs the field the
+    # particle actually felt); the paper's strategy re-places on every prediction.
+    waits_for_applied = False
 
     def __init__(self, rig: RigConfig, cfg: ControllerConfig) -> None:
         self.rig, self.cfg = rig, cfg
@@ -136,6 +156,7 @@ class InterceptStrategy(Strategy):
     """A fixed trap ahead on the predicted path, with margin for the latency's spread."""
 
     name = "intercept"
+    waits_for_applied = True
 
     def _plan(self, pred: m.Prediction, latency: Latency, now_ns: int, why: str) -> Decision:
         ahead_s = latency.t_trans_p90_s + self.cfg.intercept_lead_s
