@@ -38,6 +38,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from common.acoustics.fastmath import sin_cos
 from common.acoustics.field import (
     pressure,
     pressure_derivatives,
@@ -63,11 +64,11 @@ class _Anchor:
     """The expansion's cache: valid for one hologram and a ball of radius reanchor_m."""
 
     origin_m: np.ndarray  # r0 (3,)
-    offsets_m: np.ndarray  # r0 − c_i (N, 3)
+    offsets_m: np.ndarray  # r0 − c_i, (3, N): components in rows (contiguous)
     dist_m: np.ndarray  # |r0 − c_i| (N,)
     coeff_re: np.ndarray  # Re c_i · |r0 − c_i| (N,), Pa·m
     coeff_im: np.ndarray  # Im c_i · |r0 − c_i| (N,), Pa·m
-    moments: np.ndarray  # (N, 10) scratch: [1, k n (3), k² n_a n_b (6, _HESS_PAIRS)]
+    moments: np.ndarray  # (10, N) scratch: [1, k n (3), k² n_a n_b (6, _HESS_PAIRS)]
     work: np.ndarray  # (2, N) scratch: Re and Im of the per-element terms
     correction: np.ndarray  # (10,) complex: exact − expansion [p, ∇p, ∇∇p (pairs)] at r0
 
@@ -138,11 +139,11 @@ class AppliedField:
         d = x[None, :] - self.geom.centres_m
         r = np.sqrt(np.einsum("nc,nc->n", d, d))
         n_el = r.shape[0]
-        moments = np.empty((n_el, 10))
-        moments[:, 0] = 1.0
+        moments = np.empty((10, n_el))
+        moments[0] = 1.0
         a = _Anchor(
-            x.copy(), d, r, c.real * r, c.imag * r, moments, np.empty((2, n_el)),
-            np.zeros(10, dtype=complex),
+            x.copy(), np.ascontiguousarray(d.T), r, c.real * r, c.imag * r, moments,
+            np.empty((2, n_el)), np.zeros(10, dtype=complex),
         )
         p, g, h = pressure_derivatives(self.geom, self.phases, x[None, :], self.amplitude_pa_m)
         assert h is not None
@@ -155,11 +156,11 @@ class AppliedField:
         """[p, ∇p, ∇∇p (_HESS_PAIRS)] (10,) complex at r0 + δ from the frozen-directivity
         terms c_i (r_i0 / r_i) exp(−i k (r_i − r_i0)) (module docstring)."""
         k = self.geom.wavenumber_rad_m
-        dv = a.offsets_m + delta
-        r = np.sqrt(np.einsum("nc,nc->n", dv, dv))
+        dv = a.offsets_m + delta[:, None]  # (3, N)
+        r = np.sqrt(dv[0] * dv[0] + dv[1] * dv[1] + dv[2] * dv[2])
         inv_r = 1.0 / r
-        theta = k * (r - a.dist_m)
-        cos, sin = np.cos(theta), np.sin(theta)
+        # |θ| ≤ k |δ| ≲ 0.5 rad: float32 SIMD sin/cos (abs. error ≤ 2e-7, common.acoustics)
+        sin, cos = sin_cos(k * (r - a.dist_m))
         cr, ci = a.coeff_re * inv_r, a.coeff_im * inv_r
         w = a.work  # c e^{−iθ} = (cr cos θ + ci sin θ) + i (ci cos θ − cr sin θ)
         np.multiply(cr, cos, out=w[0])
@@ -167,10 +168,10 @@ class AppliedField:
         np.multiply(ci, cos, out=w[1])
         w[1] -= cr * sin
         mom = a.moments
-        np.multiply(dv, (k * inv_r)[:, None], out=mom[:, 1:4])  # k n_i
+        np.multiply(dv, k * inv_r, out=mom[1:4])  # k n_i
         for j, (ia, ib) in enumerate(_HESS_PAIRS):
-            np.multiply(mom[:, 1 + ia], mom[:, 1 + ib], out=mom[:, 4 + j])
-        m = w @ mom  # (2, 10)
+            np.multiply(mom[1 + ia], mom[1 + ib], out=mom[4 + j])
+        m = w @ mom.T  # (2, 10)
         s = m[0] + 1j * m[1]
         s[1:4] *= -1j  # ∇ e^{−ikr} = −i k n e^{−ikr}
         s[4:] *= -1.0  # ∇∇ e^{−ikr} ≈ −k² n nᵀ e^{−ikr}
