@@ -112,3 +112,48 @@ def test_locator_refuses_a_calibration_file_for_another_rig(tmp_path) -> None:
         proc = rig.start("locator", "--set", f"calibration_file={path}", wait=False)
         assert proc.popen.wait(30) == 2
         assert "field 'rig' = 'elsewhere'" in proc.log()
+
+
+def test_calibration_server_feeds_a_locator_that_starts_later(tmp_path) -> None:
+    """``python -m tools.calibrate serve`` publishes and answers queries: a locator started
+    after it receives the calibration by its start-up query."""
+    import sys
+
+    cal = calibration()
+    path = tmp_path / "cal.json"
+    cal.save(path)
+    with RigProcesses() as rig:
+        server = rig.spawn("calibration", [sys.executable, "-m", "tools.calibrate", "serve",
+                                           "--connect", rig.endpoint, "--set", f"file={path}"])
+        rig.wait_alive("calibration", proc=server)
+        rig.start("locator")
+        st = rig.status("locator")
+        assert st.details["calibration_source"] == "query"
+        assert st.details["calibration_created"] == cal.created_utc
+        assert st.details["model"] == "projective"
+        assert rig.status("calibration").details["file"] == str(path)
+        assert server.stop() == 0
+
+
+def test_calibration_through_the_real_loop(tmp_path) -> None:
+    """tools.calibrate's loop backend: foci through hologram → gateway → CAN → FPGA emulator
+    → simulator, hydrophone scans over Zenoh, needle tips from the rendered frames."""
+    if not hasattr(m, "HydrophoneReading"):
+        pytest.skip("common.messages has no HydrophoneReading yet (simulator hydrophone query)")
+    from tools.calibrate import LoopBackend, ScanConfig, run_calibration
+
+    with RigProcesses() as rig:
+        _, url = rig.start_can_server()
+        port = url.rsplit(":", 1)[1].strip("/")
+        rig.start("fpga_emulator", "--set", f"bus.port={port}", "--set", "faults.drop_rate=0.0")
+        rig.start("gateway", "--set", f"bus.port={port}")
+        rig.start("hologram")
+        rig.start("simulator", "--scenario-set", "streaming.enabled=false")
+        backend = LoopBackend(RIG, [rig.endpoint], timeout_s=10.0, frames=1)
+        try:
+            cal, logs = run_calibration(RIG, backend, n_points=8, holdout=2,
+                                        scan=ScanConfig(fine_points_per_axis=4))
+        finally:
+            backend.close()
+        assert all(lg.uv_px is not None for lg in logs)
+        assert cal.holdout_m["projective"]["rms"] < 60e-6, cal.summary()

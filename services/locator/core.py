@@ -260,7 +260,7 @@ class Locator:
         method = self.config.method
         state = m.ParticleState(
             position_m=est.position_m.copy(),
-            velocity_m_s=est.velocity_m_s.copy(),
+            velocity_m_s=np.clip(est.velocity_m_s, -10.0, 10.0),
             covariance=est.P.copy(),
             known_axes=known,
             cameras=cameras,
