@@ -1,0 +1,217 @@
+"""``python -m tools.viz [--connect EP] [--save FILE.rrd] [--viewer URL] [--rig FILE]``: the
+Rerun bridge of a running rig.
+
+Subscribes to the rig's keys and logs what :class:`tools.recording_rerun.RerunBridge` draws
+(previews with detections, the 3D scene, hologram phases and field slices, timing, deviations,
+controller state, CAN and status counters) to a ``.rrd`` file (``--save``) and/or a Rerun
+viewer that listens on ``--viewer URL`` (e.g. one started with ``rerun --bind 127.0.0.1``, URL
+``rerun+http://127.0.0.1:9876/proxy``). It keeps up by dropping, not queueing: previews go
+through latest-wins slots (one per camera), full camera frames are never subscribed, field
+slices are rate-limited (``--set slice_period_s=...``), and every service's status is polled
+every ``status_period_s``. SIGTERM/SIGINT flush the recording and exit 0.
+
+For a demo script: :class:`VizProcess` starts the bridge as a subprocess with ``--save`` and
+stops it with SIGTERM, checking that it flushed and exited cleanly. The bridge itself
+(:class:`RerunBridge`) has no Zenoh of its own and can be fed messages in-process.
+"""
+
+from __future__ import annotations
+
+import argparse
+import signal
+import subprocess
+import sys
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import rerun as rr
+import zenoh
+
+from common import messages as m
+from common.keys import Topic
+from common.rig import ConfigError
+from common.runtime import Service
+from common.zsession import ZenohConfigError
+from tools.recording_rerun import BridgeConfig, RerunBridge
+
+REPO = Path(__file__).resolve().parent.parent
+APPLICATION_ID = "acoustrap"
+
+
+@dataclass(frozen=True)
+class VizConfig(BridgeConfig):
+    """Bridge options plus how often the services' status is polled (s)."""
+
+    status_period_s: float = 2.0
+
+    RULES = {**BridgeConfig.RULES, "status_period_s": (0.1, 3600.0)}  # noqa: RUF012
+
+
+class VizService(Service):
+    """Bridges the rig's Zenoh keys to Rerun (file and/or viewer)."""
+
+    NAME = "viz"
+    CONFIG = VizConfig
+    TICK_S = 0.1
+
+    def build_parser(self) -> argparse.ArgumentParser:
+        p = super().build_parser()
+        p.prog = "python -m tools.viz"
+        return p
+
+    def add_arguments(self, parser: argparse.ArgumentParser) -> None:
+        parser.add_argument("--save", default=None, metavar="FILE.rrd",
+                            help="write the Rerun recording to this file")
+        parser.add_argument("--viewer", default=None, metavar="URL",
+                            help="stream to a Rerun viewer's gRPC URL "
+                                 "(e.g. rerun+http://127.0.0.1:9876/proxy)")
+        parser.add_argument("--recording-id", default=None,
+                            help="Rerun recording id (default: a fresh one)")
+
+    def __init__(self, argv: list[str] | None = None) -> None:
+        super().__init__(argv)
+        a = self.args
+        if a.save is None and a.viewer is None:
+            raise ConfigError("give --save FILE.rrd and/or --viewer URL (no viewer is spawned)")
+        if a.save is not None and not str(a.save).endswith(".rrd"):
+            raise ConfigError(f"--save = {a.save!r}: a Rerun recording file ends in .rrd")
+        self.rec = rr.RecordingStream(APPLICATION_ID, recording_id=a.recording_id)
+        self.bridge = RerunBridge(self.rig, self.rec, self.cfg)
+        sinks: list[Any] = []
+        if a.save is not None:
+            sinks.append(rr.FileSink(str(a.save)))
+        if a.viewer is not None:
+            sinks.append(rr.GrpcSink(a.viewer))
+        self.rec.set_sinks(*sinks, default_blueprint=self.bridge.blueprint())
+        self._last_status = -1e9
+
+    def _on(self, key: str) -> Any:
+        def handler(msg: Any) -> None:
+            if self.bridge.handle(key, msg):
+                self.count("out")
+        return handler
+
+    def setup(self) -> None:
+        k = self.keys
+        self.bridge.log_static_scene()
+        for cam in ("H", "V"):
+            self.subscribe(k.topic("camera", Topic.PREVIEW, cam), m.Preview,
+                           self._on(k.topic("camera", Topic.PREVIEW, cam)), latest=True,
+                           name=f"preview_{cam}")
+            self.subscribe(k.topic("camera", Topic.DETECTION, cam), m.Detection,
+                           self._on(k.topic("camera", Topic.DETECTION, cam)))
+        plain = [
+            ("locator", Topic.STATE, m.ParticleState),
+            ("locator", Topic.PREDICTION, m.Prediction),
+            ("controller", Topic.TRAP, m.TrapCommand),
+            ("controller", Topic.STATE, m.ControllerState),
+            ("hologram", Topic.PHASES, m.Hologram),
+            ("fpga", Topic.ARRAY, m.ArrayState),
+            ("gateway", Topic.APPLIED, m.Applied),
+            ("timing", Topic.ESTIMATE, m.TimingEstimate),
+            ("simulator", Topic.TRUTH, m.SimTruth),
+        ]
+        for service, topic, cls in plain:
+            key = k.topic(service, topic)
+            self.subscribe(key, cls, self._on(key))
+        self.log.info("bridging %s to %s", k.root,
+                      " and ".join(x for x in (self.args.save, self.args.viewer) if x))
+
+    def _on_status_reply(self, reply: zenoh.Reply) -> None:
+        if reply.ok is None:
+            return
+        sample = reply.ok
+        status = self.decode_sample(sample, m.Status)
+        if status is None:
+            return
+        try:
+            self.bridge.handle(str(sample.key_expr), status)
+        except Exception as exc:  # Zenoh would swallow it: count and log instead
+            self.log.exception("status of %s/%s not drawn", status.service, status.instance)
+            self.error(f"status not drawn: {type(exc).__name__}: {exc}")
+
+    def tick(self) -> None:
+        now = time.monotonic()
+        if now - self._last_status >= self.cfg.status_period_s:
+            self._last_status = now
+            # no consolidation: replies to the wildcard query carry the query's key (the
+            # runtime replies on query.key_expr), so the default would keep only one
+            self.session.get(self.keys.all_status(), self._on_status_reply, timeout=1.0,
+                             consolidation=zenoh.ConsolidationMode.NONE)
+        if self.bridge.log_field_slices():
+            self.count("field_slices")
+
+    def details(self) -> Any:
+        return {"save": self.args.save, "viewer": self.args.viewer,
+                "entities": len(self.bridge.logged)}
+
+    def teardown(self) -> None:
+        self.rec.flush(timeout_sec=10.0)
+        self.rec.disconnect()
+        self.log.info("recording flushed (%d entities, %d logs)", len(self.bridge.logged),
+                      sum(self.bridge.logged.values()))
+
+
+class VizProcess:
+    """The bridge as a subprocess writing ``save`` (for demo scripts).
+
+    ``start()`` launches ``python -m tools.viz --save FILE --connect EP``; ``stop()`` sends
+    SIGTERM, waits, and raises if the bridge did not exit 0 or left no file. Use the rig's
+    liveliness (``acoustrap/<rig>/alive/viz/main``) to know it is up.
+    """
+
+    def __init__(self, save: str | Path, connect: str, extra: list[str] | None = None,
+                 log_path: str | Path | None = None) -> None:
+        self.save = Path(save)
+        self.argv = [sys.executable, "-m", "tools.viz", "--save", str(self.save),
+                     "--connect", connect, *(extra or [])]
+        self.log_path = Path(log_path) if log_path else self.save.with_suffix(".viz.log")
+        self.popen: subprocess.Popen | None = None
+
+    def start(self) -> VizProcess:
+        with open(self.log_path, "wb") as log:
+            self.popen = subprocess.Popen(self.argv, cwd=REPO, stdout=log,
+                                          stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL)
+        return self
+
+    def stop(self, timeout: float = 20.0) -> int:
+        """SIGTERM, wait for the flush; raises RuntimeError on a bad exit or a missing file."""
+        if self.popen is None:
+            raise RuntimeError("VizProcess.stop() before start()")
+        if self.popen.poll() is None:
+            self.popen.send_signal(signal.SIGTERM)
+            try:
+                self.popen.wait(timeout)
+            except subprocess.TimeoutExpired:
+                self.popen.kill()
+                self.popen.wait(5)
+                raise RuntimeError(f"tools.viz did not stop within {timeout} s; killed") from None
+        rc = self.popen.returncode
+        if rc != 0 or not self.save.is_file():
+            log = self.log_path.read_text(errors="replace")[-2000:]
+            raise RuntimeError(f"tools.viz exited {rc}, file {self.save} "
+                               f"{'present' if self.save.is_file() else 'missing'}:\n{log}")
+        return rc
+
+    def __enter__(self) -> VizProcess:
+        return self.start()
+
+    def __exit__(self, *exc: object) -> None:
+        if self.popen is not None and self.popen.poll() is None:
+            self.stop()
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Entry point: configuration errors exit 2 with the reason, a clean stop exits 0."""
+    try:
+        service = VizService(argv)
+    except (ConfigError, ZenohConfigError) as exc:
+        print(f"viz: configuration error: {exc}", file=sys.stderr)
+        return 2
+    return service.run()
+
+
+if __name__ == "__main__":
+    sys.exit(main())
