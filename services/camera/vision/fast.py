@@ -34,6 +34,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from typing import Any, ClassVar
 
 import cv2
 import numpy as np
@@ -48,6 +49,14 @@ ACQUIRE = "fast-acquire"
 @dataclass(frozen=True)
 class FastConfig:
     """Parameters of the fast detector (relative darkening, px or diameters as named)."""
+
+    RULES: ClassVar[dict[str, Any]] = {
+        "threshold": (0.001, 1.0), "threshold_sigma": (0.0, 100.0),
+        "search_radius_diameters": (0.5, 100.0), "size_tolerance": (0.0, 0.9),
+        "diameter_tolerance": (0.0, 10.0), "max_aspect": (1.0, 100.0), "min_fill": (0.0, 2.0),
+        "min_centre_fraction": (-1.0, 1.0), "min_particle_contrast": (0.0, 1.0),
+        "max_candidates": (1, 1000),
+    }
 
     threshold: float = 0.15
     threshold_sigma: float = 5.0

@@ -23,6 +23,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from typing import Any, ClassVar
 
 import cv2
 import numpy as np
@@ -37,6 +38,12 @@ MODE = "paper"
 @dataclass(frozen=True)
 class PaperConfig:
     """Parameters of the paper pipeline (px unless named otherwise)."""
+
+    RULES: ClassVar[dict[str, Any]] = {
+        "threshold_sigma": (0.0, 100.0), "min_fill": (0.0, 10.0), "morph_kernel_px": (1, 101),
+        "ransac_iterations": (1, 100_000), "ransac_threshold_px": (0.01, 100.0),
+        "min_inlier_fraction": (0.0, 1.0), "size_tolerance": (0.0, 0.9),
+    }
 
     threshold_sigma: float = 5.0
     min_fill: float = 0.5

@@ -1,0 +1,258 @@
+"""``python -m services.camera --camera H|V``: one camera's frames in, detections out.
+
+Built on the lead's runtime (``common/runtime.py``: config, rig, Zenoh session, liveliness,
+status, clean exit). Keys (``common.keys``; ``<r>`` = ``acoustrap/<rig>``):
+
+- in: the frame source (``sources``); with the simulator, ``<r>/simulator/<cam>/frame``
+  (CameraFrame); newest frame wins, stale ones are dropped (``dropped_stale``);
+- out: ``<r>/camera/<cam>/detection`` (Detection) for every processed frame, found or an
+  explicit miss, with the frame's trace plus a ``camera`` stamp and t_dip = capture →
+  publication (ns, this host's clock); ``<r>/camera/<cam>/preview`` (Preview, JPEG with the
+  overlay) every ``preview.period_s``.
+
+The background model starts from ``background.file`` or, without one, from the first frame
+(grey closing, robust to the particle), and then folds in a frame every
+``background.blend_period_s`` outside the particle's region. Frames of the wrong size, type
+or time are refused and counted (``refused_frames``); undecodable messages are counted by
+the runtime (``refused``). A source that fails is disconnected, reported in the status
+(state ``reconnecting`` / ``no frames``) and reconnected every ``reconnect_s``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import collections
+import time
+from typing import Any
+
+import numpy as np
+
+from common import messages as m
+from common.keys import Topic
+from common.rig import ConfigError
+from common.runtime import Service
+from services.camera.config import CameraServiceConfig
+from services.camera.preview import preview_jpeg
+from services.camera.sources.base import (
+    EndOfStreamError,
+    Frame,
+    FrameError,
+    FrameSource,
+    FrameTimeoutError,
+    SourceUnavailableError,
+)
+from services.camera.sources.files import FilesSource
+from services.camera.sources.genicam import GenICamSource
+from services.camera.sources.opencv import OpenCVSource
+from services.camera.sources.simulator import SimulatorSource
+from services.camera.vision.background import BackgroundModel
+from services.camera.vision.fast import FastDetector
+from services.camera.vision.feature import Feature, SizePrior
+from services.camera.vision.paper import PaperDetector
+
+STAGE = "camera"  # the stamp this service adds to each trace
+
+
+class CameraService(Service):
+    """One camera: frames from a source, the particle's image feature, detections."""
+
+    NAME = "camera"
+    CONFIG = CameraServiceConfig
+
+    def add_arguments(self, parser: argparse.ArgumentParser) -> None:
+        parser.add_argument("--camera", required=True, choices=("H", "V"),
+                            help="which camera: H (side) or V (top)")
+
+    def default_instance(self, args: argparse.Namespace) -> str:
+        return args.camera
+
+    def __init__(self, argv: list[str] | None = None) -> None:
+        super().__init__(argv)
+        cfg: CameraServiceConfig = self.cfg
+        self.camera: str = self.args.camera
+        if not cfg.particle_min_m < cfg.particle_max_m:
+            raise ConfigError(
+                f"field 'particle_min_m' = {cfg.particle_min_m!r}: must be below "
+                f"particle_max_m = {cfg.particle_max_m!r}"
+            )
+        self.prior = SizePrior.from_rig(self.rig, self.camera, cfg.particle_min_m,
+                                        cfg.particle_max_m)
+        self.background: BackgroundModel | None = None
+        self.background_origin = "none"
+        if cfg.background.file:
+            try:
+                self.background = BackgroundModel.load(cfg.background.file,
+                                                       cfg.background.coarse_step)
+            except ValueError as exc:
+                raise ConfigError(f"field 'background.file': {exc}") from exc
+            self.background_origin = "file"
+        self.fast = FastDetector(self.prior, cfg.fast)
+        self.paper = PaperDetector(self.prior, cfg.paper)
+        self.t_dip_ms: collections.deque[float] = collections.deque(maxlen=200)
+        self.process_ms: collections.deque[float] = collections.deque(maxlen=200)
+        self.last_feature: Feature | None = None
+        self.last_trigger = 0
+        self._last_preview = 0.0
+        self._last_blend = time.monotonic()
+        self._last_frame = time.monotonic()
+        self.source: FrameSource | None = None
+        self.connected = False
+
+    # -- setup ----------------------------------------------------------------------------
+    def make_source(self) -> FrameSource:
+        """The configured frame source of this camera."""
+        cfg: CameraServiceConfig = self.cfg
+        w, h = self.rig.camera.width, self.rig.camera.height
+
+        def drop() -> None:
+            self.count("dropped_stale")
+
+        if cfg.source == "simulator":
+            return SimulatorSource(self.camera, w, h, self.keys, self.subscribe, cfg.simulator,
+                                   on_drop=drop)
+        if cfg.source == "files":
+            return FilesSource(self.camera, w, h, cfg.files, on_drop=drop)
+        if cfg.source == "opencv":
+            return OpenCVSource(self.camera, w, h, cfg.opencv, on_drop=drop)
+        return GenICamSource(self.camera, w, h, cfg.genicam, on_drop=drop)
+
+    def setup(self) -> None:
+        self.det_pub = self.publisher("camera", Topic.DETECTION, self.camera)
+        self.preview_pub = self.publisher("camera", Topic.PREVIEW, self.camera)
+        self.source = self.make_source()
+        self._spawn(self.frame_loop, f"frames-{self.camera}")
+
+    def teardown(self) -> None:
+        if self.source is not None:
+            self.source.disconnect()
+
+    # -- the frame loop -----------------------------------------------------------------
+    def frame_loop(self) -> None:
+        """Connect (and reconnect) the source; process the newest frame, one at a time."""
+        cfg: CameraServiceConfig = self.cfg
+        assert self.source is not None
+        while not self.stop_event.is_set():
+            if not self.connected:
+                try:
+                    self.source.connect()
+                    self.connected = True
+                    self._last_frame = time.monotonic()
+                    self.state = "running"
+                except SourceUnavailableError as exc:
+                    self.state = "reconnecting"
+                    self.error(str(exc), counter="source_errors")
+                    self.stop_event.wait(cfg.reconnect_s)
+                    continue
+            try:
+                frame = self.source.async_read(timeout_s=min(cfg.frame_timeout_s, 0.5))
+            except FrameTimeoutError:
+                if time.monotonic() - self._last_frame > cfg.frame_timeout_s:
+                    if self.state != "no frames":
+                        self.count("frame_timeouts")
+                    self.state = "no frames"
+                continue
+            except FrameError as exc:
+                self.error(str(exc), counter="refused_frames")
+                continue
+            except EndOfStreamError:
+                self.state = "end of recording"
+                self.stop_event.wait(cfg.reconnect_s)
+                continue
+            except Exception as exc:  # the backend failed: report, drop it, reconnect
+                self.error(f"source {self.source.kind} failed: {exc}", counter="source_errors")
+                self.source.disconnect()
+                self.connected = False
+                self.count("reconnects")
+                self.state = "reconnecting"
+                continue
+            self._last_frame = time.monotonic()
+            self.state = "running"
+            try:
+                self.process(frame)
+            except ValueError as exc:
+                self.error(f"frame {frame.trace.trigger_id} refused: {exc}",
+                           counter="refused_frames")
+
+    def process(self, frame: Frame) -> Feature:
+        """Detect, publish the Detection (and a preview when due), update the background."""
+        cfg: CameraServiceConfig = self.cfg
+        img = frame.image
+        self.count("frames")
+        if self.background is None:
+            self.background = BackgroundModel.from_single_frame(
+                img, 1.3 * self.prior.max_px, cfg.background.coarse_step
+            )
+            self.background_origin = "estimated from the first frame"
+        t0 = time.perf_counter()
+        if cfg.mode == "paper":
+            feature = self.paper.detect(img, self.background)
+        else:
+            feature = self.fast.detect(img, self.background, frame.capture_ns * 1e-9)
+        self.process_ms.append((time.perf_counter() - t0) * 1e3)
+        now = time.time_ns()
+        t_dip = max(0, now - frame.capture_ns)
+        msg = m.Detection(
+            camera=self.camera,
+            found=feature.found,
+            u=feature.u if feature.found else None,
+            v=feature.v if feature.found else None,
+            diameter_px=float(feature.diameter_px),
+            confidence=float(min(max(feature.confidence, 0.0), 1.0)),
+            roi=[int(x) for x in feature.roi],
+            mode=feature.mode,
+            t_dip_ns=min(t_dip, 60 * 10**9),
+            trace=frame.trace.stamped(STAGE, t_ns=now),
+        )
+        self.det_pub.put(msg)
+        self.count("detections" if feature.found else "misses")
+        self.t_dip_ms.append(t_dip * 1e-6)
+        self.last_feature, self.last_trigger = feature, frame.trace.trigger_id
+        mono = time.monotonic()
+        if cfg.preview.period_s > 0 and mono - self._last_preview >= cfg.preview.period_s:
+            self._last_preview = mono
+            self.publish_preview(img, feature, frame.trace.trigger_id)
+        if cfg.background.blend_period_s > 0 and mono - self._last_blend >= (
+            cfg.background.blend_period_s
+        ):
+            self._last_blend = mono
+            self.blend_background(img, feature)
+        return feature
+
+    def publish_preview(self, img: np.ndarray, feature: Feature, trigger_id: int) -> None:
+        cfg: CameraServiceConfig = self.cfg
+        jpeg = preview_jpeg(img, feature, cfg.preview.scale, cfg.preview.quality)
+        h, w = img.shape
+        self.preview_pub.put(m.Preview(camera=self.camera, jpeg=jpeg, width=w // cfg.preview.scale,
+                                       height=h // cfg.preview.scale, trigger_id=trigger_id))
+
+    def blend_background(self, img: np.ndarray, feature: Feature) -> None:
+        """Fold the frame into the background outside the particle (2 diameters around it,
+        or the whole search region when the track is uncertain)."""
+        assert self.background is not None
+        exclude = []
+        if feature.found and feature.u is not None and feature.v is not None:
+            r = int(2 * max(feature.diameter_px, self.prior.max_px))
+            exclude.append((max(int(feature.u) - r, 0), max(int(feature.v) - r, 0),
+                            int(feature.u) + r, int(feature.v) + r))
+        self.background.blend(img, self.cfg.background.alpha, exclude)
+        self.count("background_blends")
+
+    # -- status -------------------------------------------------------------------------
+    def details(self) -> Any:
+        f = self.last_feature
+        return {
+            "camera": self.camera,
+            "source": self.cfg.source,
+            "connected": bool(self.source is not None and self.connected
+                              and self.source.is_connected),
+            "mode": self.cfg.mode,
+            "background": self.background_origin,
+            "last_trigger": self.last_trigger,
+            "t_dip_ms_median": float(np.median(self.t_dip_ms)) if self.t_dip_ms else None,
+            "process_ms_median": float(np.median(self.process_ms)) if self.process_ms else None,
+            "last": None if f is None else {
+                "found": f.found, "u": None if f.u is None else float(f.u),
+                "v": None if f.v is None else float(f.v), "diameter_px": float(f.diameter_px),
+                "mode": f.mode, "reason": f.reason,
+            },
+        }

@@ -1,0 +1,145 @@
+"""The camera service: frame sources, and the real process fed with frames over a router."""
+
+from __future__ import annotations
+
+import math
+import time
+
+import cv2
+import numpy as np
+import pytest
+
+from common import messages as m
+from common.keys import Keys, Topic
+from common.rig import load_rig
+from services.camera.sources.base import (
+    EndOfStreamError,
+    Frame,
+    FrameError,
+    SourceUnavailableError,
+    check_frame,
+    new_trace,
+)
+from services.camera.sources.files import FilesSource, FilesSourceConfig
+from services.camera.sources.genicam import GenICamSource, GenICamSourceConfig
+from services.camera.vision.testframes import falling_track, make_synthetic_camera
+from services.simulator.render import RenderSettings, Scene, render_frame
+from tests.harness import RigProcesses, get_queue, wait_for
+
+RIG = load_rig()
+W, H = RIG.camera.width, RIG.camera.height
+
+
+# -- sources ----------------------------------------------------------------------------
+def test_files_source_reads_checks_and_ends(tmp_path):
+    for k in range(2):
+        cv2.imwrite(str(tmp_path / f"a{k}.png"), np.full((H, W), 100 + k, np.uint8))
+    cv2.imwrite(str(tmp_path / "b_small.png"), np.zeros((10, 10), np.uint8))
+    src = FilesSource("H", W, H, FilesSourceConfig(path=str(tmp_path), fps=0.0))
+    src.connect()
+    f0, f1 = src.read(), src.read()
+    assert f0.image[0, 0] == 100 and f1.image[0, 0] == 101
+    assert f1.trace.trigger_id == f0.trace.trigger_id + 1 and f1.capture_ns >= f0.capture_ns
+    with pytest.raises(FrameError, match="shape"):
+        src.read()
+    with pytest.raises(EndOfStreamError):
+        src.read()
+    src.disconnect()
+
+
+def test_async_read_gives_the_newest_frame_and_counts_drops(tmp_path):
+    for k in range(6):
+        cv2.imwrite(str(tmp_path / f"a{k}.png"), np.full((H, W), 10 * k, np.uint8))
+    drops = []
+    src = FilesSource("V", W, H, FilesSourceConfig(path=str(tmp_path), fps=0.0),
+                      on_drop=lambda: drops.append(1))
+    src.connect()
+    first = src.async_read(timeout_s=5.0)
+    time.sleep(1.0)  # the reader thread reads the rest meanwhile
+    last = src.async_read(timeout_s=5.0)
+    src.disconnect()
+    assert first.image[0, 0] < last.image[0, 0] == 50
+    assert drops
+
+
+def test_check_frame_refuses_bad_timestamps():
+    img = np.zeros((H, W), np.uint8)
+    now = time.time_ns()
+    check_frame(Frame(img, new_trace(1, now)), W, H, 0)
+    with pytest.raises(FrameError, match="future"):
+        check_frame(Frame(img, new_trace(1, now + 60 * 10**9)), W, H, 0)
+    with pytest.raises(FrameError, match="older"):
+        check_frame(Frame(img, new_trace(2, now - 10)), W, H, now)
+    with pytest.raises(FrameError, match="uint8"):
+        check_frame(Frame(img.astype(np.uint16), new_trace(3, now)), W, H, 0)
+
+
+def test_genicam_source_says_what_is_missing(tmp_path):
+    src = GenICamSource("H", W, H, GenICamSourceConfig(cti=str(tmp_path / "none.cti")))
+    with pytest.raises(SourceUnavailableError, match=r"harvesters|cti"):
+        src.connect()
+
+
+# -- the service process ----------------------------------------------------------------
+def frame_message(camera: str, image: np.ndarray, trigger: int) -> m.CameraFrame:
+    now = time.time_ns()
+    trace = m.Trace(trigger_id=trigger, capture_ns=now,
+                    stamps=[m.Stamp(stage="capture", host=m.HOST, t_ns=now)])
+    return m.CameraFrame(camera=camera, image=image, exposure_s=0.003, trace=trace)
+
+
+@pytest.mark.integration
+def test_camera_service_publishes_detections_with_t_dip():
+    cam = make_synthetic_camera(RIG, "H", RenderSettings(snr=30.0), seed=12,
+                                background_frames=1)
+    frames = list(falling_track(cam, RIG, 6))
+    empty = render_frame(cam.sim, Scene(), cam.rng)
+    keys = Keys("sim")
+    with RigProcesses() as rig:
+        proc = rig.start("camera", "--camera", "H", "--set", "frame_timeout_s=0.4",
+                         "--set", "preview.period_s=0.1", instance="H")
+        det_q = rig.subscribe(keys.topic("camera", Topic.DETECTION, "H"), m.Detection)
+        prev_q = rig.subscribe(keys.topic("camera", Topic.PREVIEW, "H"), m.Preview)
+        pub = rig.wait_subscribers(keys.topic("simulator", Topic.FRAME, "H"))
+
+        def send(msg: m.CameraFrame) -> None:
+            payload, enc = m.encode(msg)
+            pub.put(payload, encoding=enc)
+
+        # the first frame (empty) seeds the background model
+        send(frame_message("H", empty, 1))
+        first = get_queue(det_q, 20, "detection of the empty frame")
+        assert not first.found and first.u is None and first.trace.trigger_id == 1
+        errs = []
+        for k, (_, image, truth) in enumerate(frames, start=2):
+            send(frame_message("H", image, k))
+            det = get_queue(det_q, 20, f"detection of frame {k}")
+            assert det.trace.trigger_id == k and det.camera == "H"
+            assert det.found, det
+            errs.append(math.hypot(det.u - truth.u, det.v - truth.v))
+            assert 0 < det.t_dip_ns < 2 * 10**9
+            stamp = det.trace.stamp_of("camera")
+            assert stamp is not None
+            assert det.t_dip_ns == stamp.t_ns - det.trace.capture_ns
+            time.sleep(1 / 15)
+        assert max(errs) < 0.5
+        preview = get_queue(prev_q, 10, "preview")
+        assert preview.jpeg[:2] == b"\xff\xd8" and preview.width == W // 4
+
+        # a wrong-size frame and an undecodable payload are refused and counted
+        send(frame_message("H", np.zeros((100, 120), np.uint8), 50))
+        pub.put(b"\x93garbage", encoding=m.ENCODING_PREFIX + "CameraFrame/1")
+        st = wait_for(lambda: (s := rig.status("camera", "H")).counters.get(
+            "refused_frames", 0) >= 1 and s.counters.get("refused", 0) >= 1 and s,
+            timeout=10, what="refused counters")
+        assert st.state in ("running", "no frames")
+
+        # no frames for longer than frame_timeout_s: reported; frames again: running
+        wait_for(lambda: rig.status("camera", "H").state == "no frames", timeout=10,
+                 what="state 'no frames'")
+        send(frame_message("H", frames[-1][1], 60))
+        assert get_queue(det_q, 20, "detection after the gap").trace.trigger_id == 60
+        status = rig.status("camera", "H")
+        assert status.state == "running" and status.details["connected"]
+        assert status.counters["frames"] >= 8
+        assert proc.stop() == 0
