@@ -193,11 +193,24 @@ def test_no_trap_is_ever_commanded_outside_the_workspace(xyz, strategy):
     arm(mc, strategy=strategy)
     pos = np.clip(np.array(xyz), -0.03, 0.08)
     traps = acquire(mc, pos=pos)
-    assert traps, "placing always commands a first trap"
     for t in traps:
         assert RIG.in_workspace(t.position_m.tolist())
-    if not RIG.in_workspace(pos.tolist()):
-        assert mc.clamps >= 1 and "clamped" in mc.details()["last_note"]
+    if strategy == "paper":  # the paper's strategy always places, clamped when it must
+        assert traps, "placing always commands a first trap"
+        if not RIG.in_workspace(pos.tolist()):
+            assert mc.clamps >= 1 and "clamped" in mc.details()["last_note"]
+
+
+def test_intercept_waits_until_its_point_is_inside_the_workspace():
+    s = InterceptStrategy(RIG, ControllerConfig(intercept_lead_s=0.1))
+    lat = Latency(0.09, 0.1)
+    top = RIG.workspace.max_m[2]
+    above = np.array([0.025, 0.025, top + 0.002])  # falling at 4 mm/s: 0.8 mm in 0.2 s
+    assert s.decide(pred(3, above, FALL), lat, now(3), 0.0012).action == "keep"
+    assert s.current_m is None
+    nearly = np.array([0.025, 0.025, top + 0.0002])  # + v · 0.11 s: 0.24 mm inside
+    d = s.decide(pred(4, nearly, FALL), lat, now(4), 0.0012)
+    assert d.action == "place" and d.position_m[2] < top and not d.clamped
 
 
 # -- confirming, holding, losing -----------------------------------------------------------

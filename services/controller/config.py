@@ -77,7 +77,7 @@ class ControllerConfig:
     # only once the previous move is applied. It counters slow lateral drift out of a weak well.
     servo: bool = True
     servo_gain: float = 0.5
-    servo_deadband_m: float = 1.0e-4
+    servo_deadband_m: float = 2.5e-4
     servo_sag_m: float = -3.0e-4
     servo_period_s: float = 0.1
 

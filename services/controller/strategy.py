@@ -13,7 +13,9 @@ the rig's workspace by :func:`clamp_to_workspace` and the clamp is reported.
   point the particle reaches ``intercept_lead_s`` after the field is up with 90 %
   probability (now + p90 of t_trans, from the TimingEstimate). The trap then stays put and
   the particle falls into a field that is already there; it is re-planned only when the
-  predicted path misses it by more than ``replan_fraction`` × the zone radius.
+  predicted path misses it by more than ``replan_fraction`` × the zone radius, judged only
+  once the trap is applied. While that point is outside the workspace (a particle still above
+  it) no trap is placed: a clamped trap would sit off the path.
 """
 
 from __future__ import annotations
@@ -161,6 +163,11 @@ class InterceptStrategy(Strategy):
     def _plan(self, pred: m.Prediction, latency: Latency, now_ns: int, why: str) -> Decision:
         ahead_s = latency.t_trans_p90_s + self.cfg.intercept_lead_s
         target = extrapolate(pred, now_ns + round(ahead_s * 1e9))
+        if not self.rig.in_workspace(target.tolist()):
+            # Not there yet (e.g. still above the workspace): a clamped trap would sit off the
+            # path; wait until the intercept point itself is inside.
+            return Decision("keep", note=f"{why}: intercept point {np.round(target * 1e3, 3)}"
+                                         " mm outside the workspace, waiting")
         return _place(self.rig, target, f"{why}: intercept {ahead_s:.3f} s ahead (p90 t_trans "
                                         f"{latency.t_trans_p90_s:.3f} s + lead)")
 
