@@ -159,7 +159,8 @@ def test_streaming_lifts_the_equilibrium_by_the_drag_it_adds() -> None:
     )
     # a scale that makes the streaming 5 mm/s where the particle is held without it
     scale = 0.005 / (gain_per_scale * held.pressure_pa**2)
-    tw = twin("pdms700", "streaming.enabled=true", f"streaming.scale={scale!r}")
+    tw = twin("pdms700", "streaming.enabled=true", f"streaming.scale={scale!r}",
+              "streaming.cap_m_s=0.5")
     tw.apply_phases(synthesize("focus", tw.geom, FOCUS))
     tw.drop(FOCUS + np.array([0.0, 0.0, 0.003]), np.zeros(3))
     tw.step(int(3.0 / tw.dt_s))
@@ -202,3 +203,15 @@ def test_hydrophone_noise_is_relative() -> None:
     stage = tw.hydrophone.rotation.T @ (FOCUS - tw.hydrophone.offset_m)
     readings = np.array([tw.hydrophone_read(stage) for _ in range(400)])
     assert np.std(readings) / np.mean(readings) == pytest.approx(0.05, rel=0.2)
+
+
+def test_streaming_velocity_is_capped_and_vanishes_without_field() -> None:
+    from services.simulator.streaming import EckartStreaming
+
+    s = EckartStreaming.from_parameters(RIG, 25e-15, 0.5e-3, 0.025, 1.0, cap_m_s=0.02)
+    assert s.velocity_m_s(0.0)[2] == 0.0
+    p_small = 1e5  # Pa: Eckart ∝ |p|², well below the cap
+    assert s.velocity_m_s(2 * p_small)[2] == pytest.approx(4 * s.velocity_m_s(p_small)[2])
+    assert s.velocity_m_s(1e9)[2] == 0.02
+    with pytest.raises(ValueError, match="outer_radius_m"):
+        EckartStreaming.from_parameters(RIG, 25e-15, 0.03, 0.025, 1.0)

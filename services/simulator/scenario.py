@@ -82,13 +82,15 @@ class ArraySpec:
 @dataclass(frozen=True)
 class StreamingSpec:
     """Eckart acoustic streaming along +z in the focal column (``streaming.py``); off by
-    default. absorption_np_m_hz2 is α / f² of water (α = 0.13 Np/m at 2.3 MHz)."""
+    default. absorption_np_m_hz2 is α / f² of water (α = 0.13 Np/m at 2.3 MHz); the jet speed
+    is capped at cap_m_s (where creeping flow stops holding)."""
 
     RULES: ClassVar[dict[str, Any]] = {
         "absorption_np_m_hz2": (0.0, 1e-9),
         "beam_radius_m": (1e-5, 0.02),
         "outer_radius_m": (1e-4, 1.0),
         "scale": (0.0, 1e4),
+        "cap_m_s": (0.0, 1.0),
     }
 
     enabled: bool = False
@@ -96,6 +98,7 @@ class StreamingSpec:
     beam_radius_m: float = 0.5e-3
     outer_radius_m: float = 0.025
     scale: float = 1.0
+    cap_m_s: float = 0.02
 
 
 @dataclass(frozen=True)

@@ -23,6 +23,11 @@ assumptions make this an order-of-magnitude model (real focal jets also carry th
 harmonics' extra absorption, which raises the velocity), so it is meant for studying how an
 upward drag shifts the equilibrium, not for predicting the paper's offsets from first
 principles.
+
+The creeping-flow solution stops holding once the jet's own Reynolds number over the column
+(ρ u R / μ) reaches order 10, and at MPa focal pressures the linear absorption model does
+too; the velocity is therefore capped at ``cap_m_s`` (default 2 cm/s, Re ≈ 10 over a 0.5 mm
+column): u_s = min(u_Eckart, cap).
 """
 
 from __future__ import annotations
@@ -37,9 +42,10 @@ from common.rig import RigConfig
 
 @dataclass(frozen=True)
 class EckartStreaming:
-    """u_s = gain · |p|² along +z (module docstring); gain in (m/s)/Pa²."""
+    """u_s = min(gain · |p|², cap) along +z (module docstring); gain in (m/s)/Pa²."""
 
     gain_m_s_per_pa2: float
+    cap_m_s: float = 0.02
 
     @classmethod
     def from_parameters(
@@ -49,6 +55,7 @@ class EckartStreaming:
         beam_radius_m: float,
         outer_radius_m: float,
         scale: float,
+        cap_m_s: float = 0.02,
     ) -> EckartStreaming:
         """Build the model for ``rig``'s medium and frequency (SI arguments, see module)."""
         if not outer_radius_m > beam_radius_m > 0:
@@ -63,8 +70,9 @@ class EckartStreaming:
         column = beam_radius_m**2 / (4.0 * m.viscosity_pa_s) * (
             1.0 + 2.0 * math.log(outer_radius_m / beam_radius_m)
         )
-        return cls(scale * body_force_per_pa2 * column)
+        return cls(scale * body_force_per_pa2 * column, float(cap_m_s))
 
     def velocity_m_s(self, pressure_amplitude_pa: float) -> np.ndarray:
         """Streaming velocity (m/s, (3,)) where the pressure amplitude is |p| (Pa)."""
-        return np.array([0.0, 0.0, self.gain_m_s_per_pa2 * pressure_amplitude_pa**2])
+        u = min(self.gain_m_s_per_pa2 * pressure_amplitude_pa**2, self.cap_m_s)
+        return np.array([0.0, 0.0, u])

@@ -74,7 +74,7 @@ class Twin:
         s = scenario.streaming
         self.streaming = (
             EckartStreaming.from_parameters(
-                rig, s.absorption_np_m_hz2, s.beam_radius_m, s.outer_radius_m, s.scale
+                rig, s.absorption_np_m_hz2, s.beam_radius_m, s.outer_radius_m, s.scale, s.cap_m_s
             )
             if s.enabled
             else None
