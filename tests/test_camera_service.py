@@ -143,3 +143,37 @@ def test_camera_service_publishes_detections_with_t_dip():
         assert status.state == "running" and status.details["connected"]
         assert status.counters["frames"] >= 8
         assert proc.stop() == 0
+
+
+@pytest.mark.integration
+def test_camera_service_on_the_simulators_frames():
+    """The real simulator process renders, the camera service detects: detections agree
+    with the simulator's truth projected through its true optics."""
+    from services.simulator.optics import make_true_camera
+
+    optics = make_true_camera(RIG, "V")
+    keys = Keys("sim")
+    with RigProcesses() as rig:
+        rig.start("simulator", timeout=60)
+        rig.start("camera", "--camera", "V", instance="V")
+        det_q = rig.subscribe(keys.topic("camera", Topic.DETECTION, "V"), m.Detection)
+        truth_q = rig.subscribe(keys.topic("simulator", Topic.TRUTH), m.SimTruth)
+        get_queue(det_q, 20, "first detection (empty tank)")
+        drop = keys.topic("simulator", "drop") + "?x=0.025;y=0.026;z=0.045"
+        replies = list(rig.session.get(drop, timeout=5))
+        assert replies and replies[0].ok is not None
+        truths: dict[int, m.SimTruth] = {}
+        errs: list[float] = []
+        deadline = time.monotonic() + 20
+        while len(errs) < 8 and time.monotonic() < deadline:
+            det = get_queue(det_q, 10, "detection")
+            while not truth_q.empty():
+                t = truth_q.get()
+                truths[t.trigger_id] = t
+            t = truths.get(det.trace.trigger_id)
+            if det.found and t is not None and t.present:
+                (u, v), = optics.project(np.asarray(t.position_m))
+                errs.append(math.hypot(det.u - u, det.v - v))
+                assert det.t_dip_ns > 0
+        assert len(errs) >= 8
+        assert max(errs) < 0.3
