@@ -11,9 +11,14 @@ Accuracy (sub-pixel error vs the true projection, RMS and max, px): a falling pa
 (500 µm, 12 mm/s, 3 ms exposure) at several SNR, then at SNR 20 among debris and bubbles;
 false detections on frames with distractors only. Both detectors, same frames.
 
+Rendering (the simulator's cameras, ``services/simulator/render.py``): ms per full frame
+for an empty scene, a moving particle, a particle among distractors, and the needle, against
+a straightforward baseline measured in the same run (fresh Gaussian noise for every pixel and
+float compositing of the whole frame).
+
 Goals (issue 6): tracking ≤ 1 ms and acquisition ≤ 5 ms per frame on one core; tracking
 ≥ 30 × faster than paper mode; ≤ 0.1 px RMS at SNR 20; no false detection on frames with
-distractors only.
+distractors only. Rendering (issue 4): ≤ 8 ms per full frame.
 """
 
 from __future__ import annotations
@@ -22,6 +27,7 @@ import argparse
 import json
 import math
 import time
+from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
@@ -38,7 +44,15 @@ from services.camera.vision.testframes import (
     make_synthetic_camera,
     random_particle_frames,
 )
-from services.simulator.render import RenderSettings
+from services.simulator.render import (
+    NeedleView,
+    ParticleView,
+    RenderSettings,
+    Scene,
+    make_sim_camera,
+    random_distractors,
+    render_frame,
+)
 
 GOALS = {
     "track_ms": 1.0,
@@ -46,6 +60,7 @@ GOALS = {
     "speedup_track_vs_paper": 30.0,
     "rms_px_snr20": 0.1,
     "false_detections": 0,
+    "render_ms": 8.0,
 }
 DISTRACTORS = {"debris_count": 12, "bubble_count": 5}
 
@@ -123,6 +138,48 @@ def false_detections(rig, n: int) -> dict[str, int]:
     return counts
 
 
+def render_speed(rig, n: int) -> dict[str, Any]:
+    """ms per full frame of the renderer for four scenes, and of the naive baseline."""
+    from services.simulator.optics import make_true_camera
+
+    settings = RenderSettings(snr=20.0, **DISTRACTORS)
+    sim = make_sim_camera(make_true_camera(rig, "H"), settings, seed=3)
+    rng = np.random.default_rng(0)
+    particle = ParticleView((0.025, 0.026, 0.041), 500e-6, (0.0005, 0.0, -0.015))
+    scenes = {
+        "empty": Scene(),
+        "particle": Scene(particle=particle, exposure_s=0.003),
+        "particle + distractors": Scene(particle=particle, exposure_s=0.003,
+                                        distractors=random_distractors(rig, settings, rng)),
+        "needle": Scene(needle=NeedleView((0.022, 0.024, 0.038))),
+    }
+    out_buf = np.empty(sim.shape, dtype=np.uint8)
+    result: dict[str, Any] = {}
+    for name, scene in scenes.items():
+        render_frame(sim, scene, rng, out=out_buf)  # warm-up (needle cache, page faults)
+        times = []
+        for _ in range(n):
+            t0 = time.perf_counter()
+            render_frame(sim, scene, rng, out=out_buf)
+            times.append(time.perf_counter() - t0)
+        result[name] = _ms(times)
+    # baseline: what a direct implementation does per frame: the same shadow rendered
+    # without noise, then fresh Gaussian noise for every pixel and float compositing
+    clean_cam = make_sim_camera(make_true_camera(rig, "H"), replace(settings, snr=math.inf),
+                                seed=3)
+    sigma = np.float32(settings.background_dn / settings.snr)
+    times = []
+    for _ in range(max(3, n // 3)):
+        t0 = time.perf_counter()
+        clean = render_frame(clean_cam, scenes["particle"], rng).astype(np.float32)
+        noisy = clean + rng.standard_normal(clean.shape, dtype=np.float32) * sigma
+        np.clip(noisy, 0, 255, out=noisy)
+        noisy.astype(np.uint8)
+        times.append(time.perf_counter() - t0)
+    result["baseline: per-pixel noise + float frame"] = _ms(times)
+    return result
+
+
 def main(argv: list[str]) -> int:
     p = argparse.ArgumentParser(prog="python -m tools.bench vision", description=__doc__)
     p.add_argument("--json", required=True, type=Path, metavar="FILE")
@@ -142,6 +199,7 @@ def main(argv: list[str]) -> int:
         result["accuracy"][f"snr {snr:g}"] = accuracy(rig, snr, n, distractors=False)
     result["accuracy"]["snr 20 + distractors"] = accuracy(rig, 20.0, n, distractors=True)
     result["false_detections"] = false_detections(rig, n)
+    result["render"] = render_speed(rig, 3 * n)
 
     sp = result["speed"]
     speedup = sp["paper"]["median_ms"] / sp["fast-track"]["median_ms"]
@@ -154,6 +212,8 @@ def main(argv: list[str]) -> int:
         "speedup_track_vs_paper": speedup >= GOALS["speedup_track_vs_paper"],
         "rms_px_snr20": result["accuracy"]["snr 20"]["fast"]["rms_px"] <= GOALS["rms_px_snr20"],
         "false_detections": fd["fast"] == 0,
+        "render_ms": max(r["median_ms"] for k, r in result["render"].items()
+                         if not k.startswith("baseline")) <= GOALS["render_ms"],
     }
     result["goals_met"] = checks
 
@@ -172,6 +232,9 @@ def main(argv: list[str]) -> int:
               f" {q['rms_px']:10.3f} {q['max_px']:7.1f} {q['misses']:5d}")
     print(f"  false detections on {fd['frames']} distractor-only frames: fast {fd['fast']}, "
           f"paper {fd['paper']}")
+    print(f"{'render (camera H, SNR 20)':28s} {'median ms':>10s} {'p90 ms':>8s}")
+    for name, r in result["render"].items():
+        print(f"  {name:38s} {r['median_ms']:10.2f} {r['p90_ms']:8.2f}")
     print("goals: " + ", ".join(f"{k} {'ok' if v else 'MISSED'}" for k, v in checks.items()))
     args.json.write_text(json.dumps(result, indent=1))
     return 0

@@ -35,8 +35,8 @@ What a frame contains, and how each part is modelled (approximations are named):
 Speed: a frame costs one saturating add (background + noise window, cv2, ~1 ms) plus the
 work in small patches around the objects: transmissions are multiplied into a full-frame
 float buffer only inside their boxes, the boxes are then re-quantised with their noise and
-reset (overlapping objects compose multiplicatively). The needle's transmission is cached
-while the needle does not move. Frame dropping is decided by the caller.
+reset (overlapping objects compose multiplicatively). The transmissions of the needle and
+of the distractors are cached while they do not move. Frame dropping is decided by the caller.
 """
 
 from __future__ import annotations
@@ -179,6 +179,7 @@ class SimCamera:
     noise_offset: int = 0
     transmission: np.ndarray = field(repr=False, default_factory=lambda: np.ones((1, 1)))
     needle_cache: tuple[NeedleView | None, list] = field(repr=False, default=(None, []))
+    distractor_cache: tuple[tuple, list] = field(repr=False, default=((), []))
 
     @property
     def shape(self) -> tuple[int, int]:
@@ -391,6 +392,20 @@ def _needle_patches(cam: SimCamera, needle: NeedleView) -> list:
     return patches
 
 
+def _distractor_patches(cam: SimCamera, scene: Scene) -> list:
+    """Boxes and transmissions of the scene's distractors (cached while they stay put)."""
+    patches = []
+    for dis in scene.distractors:
+        profile = _debris_profile(dis.contrast) if dis.kind == "debris" else _bubble_profile(
+            dis.contrast
+        )
+        got = _round_object(cam, np.asarray(dis.xyz_m, dtype=float)[None], dis.diameter_m,
+                            profile)
+        if got is not None:
+            patches.append(got)
+    return patches
+
+
 def random_distractors(
     rig: RigConfig, settings: RenderSettings, rng: np.random.Generator
 ) -> tuple[Distractor, ...]:
@@ -483,14 +498,10 @@ def render_frame(
         )
         if got is not None:
             patches.append(got)
-    for dis in scene.distractors:
-        profile = _debris_profile(dis.contrast) if dis.kind == "debris" else _bubble_profile(
-            dis.contrast
-        )
-        got = _round_object(camera, np.asarray(dis.xyz_m, dtype=float)[None], dis.diameter_m,
-                            profile)
-        if got is not None:
-            patches.append(got)
+    if scene.distractors:
+        if camera.distractor_cache[0] != scene.distractors:
+            camera.distractor_cache = (scene.distractors, _distractor_patches(camera, scene))
+        patches.extend(camera.distractor_cache[1])
     if scene.needle is not None:
         if camera.needle_cache[0] != scene.needle:
             camera.needle_cache = (scene.needle, _needle_patches(camera, scene.needle))
