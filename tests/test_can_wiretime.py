@@ -173,3 +173,18 @@ def test_bad_frames_are_refused_with_the_field() -> None:
         Frame(0x10, b"", brs=True)
     with pytest.raises(ValueError, match="data_bitrate"):
         w.BusTiming(500_000, 100_000)
+
+
+@settings(max_examples=300, deadline=None)
+@given(ident=st.integers(0, 0x7FF), fd=st.booleans(), brs=st.booleans(), ext=st.booleans(),
+       n=st.sampled_from([0, 1, 5, 8, 12, 16, 20, 24, 32, 48, 64]),
+       fill=st.sampled_from(["zeros", "ones", "random"]), seed=st.integers(0, 2**32 - 1))
+def test_byte_table_count_equals_the_bit_by_bit_reference(
+    ident: int, fd: bool, brs: bool, ext: bool, n: int, fill: str, seed: int
+) -> None:
+    import random
+
+    n = n if fd else min(n, 8)
+    data = {"zeros": bytes(n), "ones": b"\xff" * n, "random": random.Random(seed).randbytes(n)}
+    f = Frame(ident, data[fill], is_fd=fd, brs=fd and brs, extended=ext)
+    assert w.frame_bits(f) == w.frame_bits_reference(f)

@@ -150,6 +150,13 @@ class BusLink:
                 wait *= 2
 
     def recv(self, timeout_s: float) -> Frame | None:
+        got = self.recv_stamped(timeout_s)
+        return None if got is None else got[0]
+
+    def recv_stamped(self, timeout_s: float) -> tuple[Frame, float] | None:
+        """The next data frame and its bus timestamp (python-can's ``Message.timestamp``:
+        wall-clock seconds from the interface; for python-can-remote, when the server put it
+        on its bus), or None after ``timeout_s``."""
         deadline = time.monotonic() + max(0.0, timeout_s)
         while True:
             remaining = deadline - time.monotonic()
@@ -166,7 +173,7 @@ class BusLink:
                     return None
                 continue
             try:
-                return from_message(msg)
+                return from_message(msg), float(msg.timestamp)
             except ValueError:
                 self.error_frames += 1
 

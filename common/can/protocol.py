@@ -454,20 +454,32 @@ def decode_frame(frame: Frame) -> Record:
     raise ProtocolError(f"frame {fid:#05x}: identifier not used by the protocol")
 
 
-def hologram_frames(
-    layout: Layout, fmt: FrameFormat, seq: int, levels: np.ndarray
-) -> tuple[list[Frame], list[int]]:
-    """BEGIN + every board's chunks + CHECK for one hologram, and each board's expected CRC-32.
+class HologramFrames:
+    """The frames of one hologram: BEGIN, each board's chunks (with the CRC-32 its ACK must
+    report) and CHECK. Board frames are packed when first asked for, so the first board's
+    chunks can be on the wire while the others are still being packed.
 
     ``levels`` is the whole array (ny, nx)."""
-    tiling = layout.tiling
-    if levels.shape != (tiling.ny, tiling.nx):
-        raise ValueError(f"levels shape = {levels.shape}: expected ({tiling.ny}, {tiling.nx})")
-    frames = [begin_frame(fmt, seq, layout.bits, tiling)]
-    crcs = []
-    for tile in tiling.tiles():
-        stream = board_stream(levels, tile, layout.bits)
-        crcs.append(crc32(stream))
-        frames += chunk_frames(layout, fmt, tile.index, stream)
-    frames.append(check_frame(fmt, seq))
-    return frames, crcs
+
+    def __init__(self, layout: Layout, fmt: FrameFormat, seq: int, levels: np.ndarray) -> None:
+        tiling = layout.tiling
+        if levels.shape != (tiling.ny, tiling.nx):
+            raise ValueError(f"levels shape = {levels.shape}: expected ({tiling.ny}, {tiling.nx})")
+        self.layout, self.fmt, self.seq, self.levels = layout, fmt, seq, levels
+        self.begin = begin_frame(fmt, seq, layout.bits, tiling)
+        self.check = check_frame(fmt, seq)
+        self._chunks: dict[int, list[Frame]] = {}
+        self._crcs: dict[int, int] = {}
+
+    def chunks(self, board: int) -> list[Frame]:
+        """Board ``board``'s chunk frames."""
+        if board not in self._chunks:
+            stream = board_stream(self.levels, self.layout.tiling.tile(board), self.layout.bits)
+            self._crcs[board] = crc32(stream)
+            self._chunks[board] = chunk_frames(self.layout, self.fmt, board, stream)
+        return self._chunks[board]
+
+    def crc(self, board: int) -> int:
+        """The CRC-32 of board ``board``'s stream."""
+        self.chunks(board)
+        return self._crcs[board]

@@ -61,7 +61,7 @@ class SenderConfig:
     """Retry and timeout policy of the gateway's sender."""
 
     max_retries: int = 3  # extra rounds after the first, for buffers and for the commit each
-    ack_margin_s: float = 0.02  # ACK deadline beyond the worst-case wire time, s
+    ack_margin_s: float = 0.1  # ACK deadline beyond the worst-case wire time, s
     tx_window_s: float = 0.003  # keep at most this much wire time queued ahead (0: no limit)
     abort_superseded: bool = False
 
@@ -186,18 +186,13 @@ class Sender:
         layout = self.layout(bits)
         self.seq = (self.seq + 1) % 256
         seq = self.seq
-        frames, crcs = p.hologram_frames(layout, self.fmt, seq, levels)
-        begin, check = frames[0], frames[-1]
-        chunks = [
-            frames[1 + layout.first_chunk(b) : 1 + layout.first_chunk(b) + layout.n_chunks(b)]
-            for b in range(self.tiling.n_boards)
-        ]
+        holo = p.HologramFrames(layout, self.fmt, seq, levels)
         res = TransferResult(ok=False, seq=seq, enabled=enable, payload_bytes=layout.payload_bytes)
         first_frames = self.frames_sent
         res.t_start_ns = self.link.now_ns()
         try:
-            self._buffers(res, begin, chunks, check, crcs, superseded)
-            self._commit(res, seq, enable, crcs)
+            self._buffers(res, holo, superseded)
+            self._commit(res, seq, enable, holo)
             res.ok = True
         except _SupersededError:
             res.superseded = True
@@ -212,25 +207,22 @@ class Sender:
     def _buffers(
         self,
         res: TransferResult,
-        begin: Frame,
-        chunks: list[list[Frame]],
-        check: Frame,
-        crcs: list[int],
+        holo: p.HologramFrames,
         superseded: Callable[[], bool] | None,
     ) -> None:
         all_boards = set(range(self.tiling.n_boards))
         todo, need_begin, first = set(all_boards), True, True
         while True:
             if need_begin:
-                self._send(begin)
+                self._send(holo.begin)
                 todo = set(all_boards)
             for b in sorted(todo):
-                for frame in chunks[b]:
+                for frame in holo.chunks(b):
                     if first and self.config.abort_superseded and superseded and superseded():
                         raise _SupersededError
                     self._send(frame)
             first = False
-            self._send(check)
+            self._send(holo.check)
             acks = self._await((p.AckKind.BUFFER, p.AckKind.REFUSED), todo)
             problems: dict[int, str] = {}
             need_begin = False
@@ -249,8 +241,8 @@ class Sender:
                     need_begin = True
                 elif not ack.complete:
                     problems[b] = f"{ack.missing} chunks missing"
-                elif ack.crc != crcs[b]:
-                    problems[b] = f"CRC-32 {ack.crc:#010x} ≠ {crcs[b]:#010x}"
+                elif ack.crc != holo.crc(b):
+                    problems[b] = f"CRC-32 {ack.crc:#010x} ≠ {holo.crc(b):#010x}"
                 else:
                     res.buffer_acks_ns[b] = t
             if not problems:
@@ -266,7 +258,7 @@ class Sender:
             )
             todo = set(problems)
 
-    def _commit(self, res: TransferResult, seq: int, enable: bool, crcs: list[int]) -> None:
+    def _commit(self, res: TransferResult, seq: int, enable: bool, holo: p.HologramFrames) -> None:
         todo = set(range(self.tiling.n_boards))
         while True:
             self._send(p.commit_frame(self.fmt, seq, enable))
@@ -279,7 +271,7 @@ class Sender:
                 ack, t = acks[b]
                 if ack.error or ack.seq != seq or not ack.complete:
                     problems[b] = f"refused the commit (front seq {ack.seq})"
-                elif ack.crc != crcs[b] or ack.enabled != enable:
+                elif ack.crc != holo.crc(b) or ack.enabled != enable:
                     problems[b] = "front buffer or output state differs"
                 else:
                     res.commit_acks_ns[b] = t

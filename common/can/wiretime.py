@@ -283,7 +283,44 @@ def _fd_fixed_stuff(crc_width: int) -> int:
 
 
 def frame_bits(frame: Frame) -> FrameBits:
-    """Exact bit count of ``frame`` on the wire (stuffing computed from its bits)."""
+    """Exact bit count of ``frame`` on the wire (stuffing computed from its bits).
+
+    Byte-table implementation of :func:`frame_bits_reference` (same result, a few times
+    faster: the emulator computes it for every frame)."""
+    n = len(frame.data)
+    if not frame.is_fd:
+        header = _classic_header(frame)
+        crc = _crc15_fast(header, frame.data)
+        state, stuff, _ = _stuff_walk(_START, header)
+        state, k, _ = _stuff_bytes(state, frame.data)
+        stuff += k
+        _, k, _ = _stuff_walk(state, bits_of(crc, 15))
+        stuff += k
+        region = len(header) + 8 * n + 15
+        return FrameBits(nominal=region + stuff + _CLASSIC_TAIL_BITS, data=0, stuff=stuff)
+    arb = _fd_arbitration(frame)
+    # stuff bits inserted after bit i < BRS index are nominal; from BRS on, data phase
+    state, nominal_stuff, _ = _stuff_walk(_START, arb[:-1])
+    state, k, last = _stuff_walk(state, [arb[-1], 0, *bits_of(fd_dlc(n), 4)])
+    data_stuff = k
+    if n:
+        state, k, last = _stuff_bytes(state, frame.data)
+        data_stuff += k
+    if last:  # a stuff bit due after the last data bit is the first fixed stuff bit
+        data_stuff -= 1
+    width = 17 if n <= 16 else 21
+    fixed = _fd_fixed_stuff(width)
+    nominal = len(arb) + nominal_stuff + _FD_NOMINAL_TAIL_BITS
+    data = 1 + 4 + 8 * n + data_stuff + fixed + 4 + width + 1  # ESI, DLC, data, CRC field, del
+    stuff = nominal_stuff + data_stuff
+    if frame.brs:
+        return FrameBits(nominal=nominal, data=data, stuff=stuff, fixed_stuff=fixed)
+    return FrameBits(nominal=nominal + data, data=0, stuff=stuff, fixed_stuff=fixed)
+
+
+def frame_bits_reference(frame: Frame) -> FrameBits:
+    """:func:`frame_bits` bit by bit, straight from the frame layout (the specification the
+    fast version is tested against)."""
     if not frame.is_fd:
         region = classic_stuffed_region(frame)
         stuff = count_stuff_bits(region)
@@ -294,7 +331,7 @@ def frame_bits(frame: Frame) -> FrameBits:
     if positions and positions[-1] == len(region) - 1:
         positions.pop()
     brs_index = len(arb) - 1
-    nominal_stuff = sum(1 for p in positions if p < brs_index)
+    nominal_stuff = sum(1 for pos in positions if pos < brs_index)
     data_stuff = len(positions) - nominal_stuff
     width = 17 if len(frame.data) <= 16 else 21
     fixed = _fd_fixed_stuff(width)
@@ -303,6 +340,77 @@ def frame_bits(frame: Frame) -> FrameBits:
     if frame.brs:
         return FrameBits(nominal=nominal, data=data, stuff=len(positions), fixed_stuff=fixed)
     return FrameBits(nominal=nominal + data, data=0, stuff=len(positions), fixed_stuff=fixed)
+
+
+# -- byte tables for frame_bits -----------------------------------------------------------------
+# Stuffing state: 0 = nothing sent yet, 1 + 4·bit + (run − 1) = the last `run` bits were `bit`.
+_START = 0
+
+
+def _step(state: int, b: int) -> tuple[int, bool]:
+    """One bit through the stuffing automaton: (next state, stuff bit inserted after it)."""
+    if state and (state - 1) // 4 == b:
+        run = (state - 1) % 4 + 2
+    else:
+        run = 1
+    if run == 5:
+        return 1 + 4 * (1 - b), True  # the stuff bit (complement) starts a run of 1
+    return 1 + 4 * b + (run - 1), False
+
+
+_STEP = [_step(state, b) for state in range(9) for b in (0, 1)]
+
+
+def _stuff_walk(state: int, bits: list[int]) -> tuple[int, int, bool]:
+    """Bits through the automaton: (state, stuff bits inserted, one inserted after the last)."""
+    count, last = 0, False
+    step = _STEP
+    for b in bits:
+        state, last = step[2 * state + b]
+        count += last
+    return state, count, last
+
+
+def _build_stuff_table() -> list[tuple[int, int, bool]]:
+    return [_stuff_walk(state, bits_of(byte, 8)) for state in range(9) for byte in range(256)]
+
+
+_STUFF_TABLE = _build_stuff_table()
+
+
+def _stuff_bytes(state: int, data: bytes) -> tuple[int, int, bool]:
+    count, last = 0, False
+    for byte in data:
+        state, k, last = _STUFF_TABLE[state * 256 + byte]
+        count += k
+    return state, count, last
+
+
+def _build_crc_table(poly: int, width: int) -> list[int]:
+    mask = (1 << width) - 1
+    out = []
+    for i in range(256):
+        crc = i << (width - 8)
+        for _ in range(8):
+            crc = ((crc << 1) ^ poly) & mask if crc & (1 << (width - 1)) else (crc << 1) & mask
+        out.append(crc)
+    return out
+
+
+_CRC15_TABLE = _build_crc_table(CRC15_POLY, 15)
+
+
+def _crc15_fast(head: list[int], data: bytes) -> int:
+    """CRC-15 of ``head`` bits then ``data`` bytes: bit by bit for the head, a byte table
+    after (the bytes need not be byte-aligned in the frame: CRC is a running division)."""
+    width = 15
+    crc = crc_bits(head, CRC15_POLY, width, 0)
+    mask = (1 << width) - 1
+    table = _CRC15_TABLE
+    shift = width - 8
+    for byte in data:
+        crc = ((crc << 8) & mask) ^ table[((crc >> shift) ^ byte) & 0xFF]
+    return crc
 
 
 def frame_time_s(frame: Frame, timing: BusTiming) -> float:

@@ -97,13 +97,14 @@ class FpgaEmulator(Service):
             now = time.monotonic()
             wait = self.cfg.idle_poll_s if nxt is None else min(self.cfg.idle_poll_s, nxt - now)
             try:
-                frame = self.link.recv(max(0.0, wait))
+                got = self.link.recv_stamped(max(0.0, wait))
                 now = time.monotonic()
-                if frame is not None:
+                if got is not None:
+                    frame, stamp = got
                     self.count("frames_rx")
                     if frame.arbitration_id in (p.ID_BEGIN, p.ID_COMMIT):
                         self.arrivals[frame.arbitration_id] = time.time_ns()
-                    self.core.receive(frame, now)
+                    self.core.receive(frame, self.arrival(stamp, now))
                 for out in self.core.advance(now):
                     if isinstance(out, Transmit):
                         self.link.send(out.frame)
@@ -114,6 +115,14 @@ class FpgaEmulator(Service):
                 self.error(f"CAN bus failed: {exc}", counter="bus_errors")
                 self.link.close()
                 self.link = None
+
+    @staticmethod
+    def arrival(stamp_s: float, now_mono: float) -> float:
+        """When a frame reached the bus, on the monotonic clock: the bus timestamp (the CAN
+        server's, wall clock) when it is plausible, else the moment we read it. Using the
+        bus's stamp keeps the emulator's own scheduling delays out of the wire timing."""
+        age = time.time() - stamp_s
+        return now_mono - age if 0.0 <= age < 0.5 else now_mono
 
     def publish_state(self, ev: ArrayEvent) -> None:
         """ArrayState for the simulator; commit time converted to the wall clock."""
