@@ -1,0 +1,250 @@
+"""``python -m tools.bench can --json FILE``: CAN link figures per bus configuration.
+
+For classic 500 kbit/s at 8 and 4 bits and CAN FD 500 kbit/s / 2 Mbit/s at 8 bits, on the
+paper's rig (50 × 50 elements, 2 × 2 boards), with single-focus holograms (Eq. 3):
+
+- model: the wire-time model (common/can/wiretime.py) of the exact frames of each hologram,
+  BEGIN → chunks → CHECK → 4 ACKs → COMMIT delivered, from the in-process simulated wire; and
+  the model's cycle (+ the 4 commit ACKs) as POH/s;
+- measured hologram-to-commit through the real processes (router, python-can-remote server,
+  gateway, FPGA emulator): from the gateway receiving the hologram (its ``gateway`` trace
+  stamp) to the emulator's commit (``ArrayState.commit_ns``), median and p90 over the runs;
+- POH/s sustained: holograms published at 200 Hz for a few seconds (latest wins), commits
+  per second counted from the gateway's ``Applied`` events.
+
+Baseline measured in the same run: the same gateway without transmit pacing
+(``sender.tx_window_s = 0``: every frame of a hologram handed to the bus in one burst, the
+straightforward way), and the naive estimate payload bits / bit rate.
+
+Goals: measured within 5 % of the model; classic 8-bit ≤ 90 ms and ≥ 11 POH/s; classic 4-bit
+≤ 45 ms; FD ≤ 17 ms and ≥ 50 POH/s.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import queue
+import statistics
+import time
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from common import messages as m
+from common.acoustics.geometry import ArrayGeometry
+from common.acoustics.quantise import quantise
+from common.acoustics.traps import focus_phases
+from common.can import protocol as p
+from common.can.emulator import EmulatorCore
+from common.can.simbus import SimulatedLink
+from common.can.transfer import Sender
+from common.can.wiretime import BusTiming
+from common.keys import Topic
+from common.rig import RigConfig, load_rig
+from tools.rigctl import LoopbackRig, get_queue
+
+
+@dataclass(frozen=True)
+class Case:
+    name: str
+    rig_set: tuple[str, ...]
+    bits: int
+    max_commit_s: float
+    min_poh_s: float | None
+
+
+CASES = (
+    Case("classic 500k 8-bit", ("can.fd=false",), 8, 0.090, 11.0),
+    Case("classic 500k 4-bit", ("can.fd=false",), 4, 0.045, None),
+    Case("FD 500k/2M 8-bit", ("can.fd=true", "can.data_bitrate=2000000"), 8, 0.017, 50.0),
+)
+
+
+def focus_holograms(rig: RigConfig, bits: int, n: int, seed: int = 0) -> list[np.ndarray]:
+    """``n`` single-focus POHs (Eq. 3) at random points of the workspace, as levels."""
+    geom = ArrayGeometry.from_rig(rig)
+    rng = np.random.default_rng(seed)
+    lo, hi = np.array(rig.workspace.min_m), np.array(rig.workspace.max_m)
+    out = []
+    for _ in range(n):
+        point = lo + rng.random(3) * (hi - lo)
+        phases = focus_phases(geom, point).reshape(rig.array.ny, rig.array.nx)
+        out.append(quantise(phases, bits))
+    return out
+
+
+def model_times(
+    rig: RigConfig, holos: list[np.ndarray], bits: int
+) -> tuple[list[float], list[float]]:
+    """Per hologram: (start → COMMIT delivered, start → last commit ACK) on the model wire, s."""
+    tiling = p.Tiling.from_rig(rig)
+    fmt = p.FrameFormat(fd=rig.can.fd)
+    timing = BusTiming(rig.can.nominal_bitrate, rig.can.data_bitrate if rig.can.fd else None)
+    link = SimulatedLink(EmulatorCore(tiling, timing, fmt))
+    sender = Sender(link, tiling, fmt, timing)
+    commit, cycle = [], []
+    for levels in holos:
+        t0 = link.t_s
+        res = sender.apply(levels, bits)
+        if not res.ok:
+            raise RuntimeError(f"model transfer failed: {res.error}")
+        ev = [e for e in link.events if e.kind == "commit"][-1]
+        commit.append(ev.t_s - t0)
+        cycle.append(res.t_commit_ns / 1e9 - t0)
+    return commit, cycle
+
+
+def _drain(q: queue.Queue) -> list[Any]:
+    out = []
+    while True:
+        try:
+            out.append(q.get_nowait())
+        except queue.Empty:
+            return out
+
+
+def measure_latency(rig: LoopbackRig, holos: list[np.ndarray], bits: int, first_id: int,
+                    ) -> dict[str, Any]:
+    """Closed loop: publish one hologram, wait for its ArrayState; hologram-to-commit times."""
+    key = rig.keys.topic("hologram", Topic.PHASES)
+    applied = rig.subscribe(rig.keys.topic("gateway", Topic.APPLIED), m.Applied)
+    states = rig.subscribe(rig.keys.topic("fpga", Topic.ARRAY), m.ArrayState)
+    rig.wait_subscribers(key)
+    rx_to_commit, put_to_commit, retries, exact = [], [], 0, 0
+    for i, levels in enumerate(holos):
+        trap_id = first_id + i
+        holo = m.Hologram(trap_id=trap_id, kind="focus", position_m=np.array([0.02, 0.02, 0.04]),
+                          levels=levels, bits=bits, enabled=True,
+                          trace=m.Trace(trigger_id=trap_id, capture_ns=time.time_ns()))
+        t_put = time.time_ns()
+        rig.put(key, holo)
+        while True:
+            a = get_queue(applied, 10, "Applied")
+            if a.trap_id == trap_id:
+                break
+        if not a.ok:
+            raise RuntimeError(f"transfer failed: {a.error}")
+        while True:
+            s = get_queue(states, 10, "ArrayState")
+            if np.array_equal(s.levels, levels):
+                break
+        exact += 1
+        retries += a.retries
+        rx = a.trace.stamp_of("gateway").t_ns
+        rx_to_commit.append((s.commit_ns - rx) * 1e-9)
+        put_to_commit.append((s.commit_ns - t_put) * 1e-9)
+        time.sleep(0.02)
+    return {"rx_to_commit_s": rx_to_commit, "put_to_commit_s": put_to_commit,
+            "retries": retries, "bit_exact": exact}
+
+
+def measure_sustained(rig: LoopbackRig, holos: list[np.ndarray], bits: int, first_id: int,
+                      seconds: float, rate_hz: float = 200.0) -> float:
+    """Publish at ``rate_hz`` for ``seconds``; committed holograms per second."""
+    key = rig.keys.topic("hologram", Topic.PHASES)
+    applied = rig.subscribe(rig.keys.topic("gateway", Topic.APPLIED), m.Applied)
+    rig.wait_subscribers(key)
+    t_end = time.monotonic() + seconds
+    i = 0
+    next_t = time.monotonic()
+    while time.monotonic() < t_end:
+        levels = holos[i % len(holos)]
+        rig.put(key, m.Hologram(trap_id=first_id + i, kind="focus",
+                                position_m=np.array([0.02, 0.02, 0.04]), levels=levels,
+                                bits=bits, enabled=True, trace=None))
+        i += 1
+        next_t += 1.0 / rate_hz
+        time.sleep(max(0.0, next_t - time.monotonic()))
+    time.sleep(0.3)
+    ok = [a for a in _drain(applied) if a.ok and a.trap_id >= first_id]
+    if len(ok) < 2:
+        return 0.0
+    span = (ok[-1].t_commit_ns - ok[0].t_commit_ns) * 1e-9
+    return (len(ok) - 1) / span
+
+
+def _stat(xs: list[float]) -> dict[str, float]:
+    xs = sorted(xs)
+    return {"median": statistics.median(xs), "p90": xs[min(len(xs) - 1, int(0.9 * len(xs)))],
+            "min": xs[0], "max": xs[-1]}
+
+
+def run_case(case: Case, n: int, seconds: float) -> dict[str, Any]:
+    rig_cfg = load_rig(overrides=list(case.rig_set))
+    holos = focus_holograms(rig_cfg, case.bits, n)
+    commit_model, cycle_model = model_times(rig_cfg, holos, case.bits)
+    layout = p.Layout(p.Tiling.from_rig(rig_cfg), case.bits, rig_cfg.can.fd)
+    naive_s = layout.payload_bytes * 8 / (
+        rig_cfg.can.data_bitrate if rig_cfg.can.fd else rig_cfg.can.nominal_bitrate)
+    out: dict[str, Any] = {
+        "case": case.name, "bits": case.bits, "fd": rig_cfg.can.fd,
+        "payload_bytes": layout.payload_bytes, "chunks": layout.total_chunks,
+        "model_commit_s": _stat(commit_model), "model_cycle_s": _stat(cycle_model),
+        "model_poh_s": 1.0 / statistics.median(cycle_model), "naive_s": naive_s,
+    }
+    with LoopbackRig(rig_set=list(case.rig_set)) as rig:
+        _, url = rig.start_can_server()
+        port = url.rsplit(":", 1)[1].strip("/")
+        rig.start("fpga_emulator", "--set", f"bus.port={port}")
+        gw = rig.start("gateway", "--set", f"bus.port={port}", "--set", "watchdog.enabled=false")
+        measure_latency(rig, holos[:3], case.bits, 1)  # warm-up (subscriptions, caches)
+        lat = measure_latency(rig, holos, case.bits, 1000)
+        out["measured_rx_to_commit_s"] = _stat(lat["rx_to_commit_s"])
+        out["measured_put_to_commit_s"] = _stat(lat["put_to_commit_s"])
+        out["retries"], out["bit_exact"] = lat["retries"], lat["bit_exact"]
+        out["poh_s"] = measure_sustained(rig, holos, case.bits, 100_000, seconds)
+        gw.stop()
+        rig.start("gateway", "--set", f"bus.port={port}", "--set", "watchdog.enabled=false",
+                  "--set", "sender.tx_window_s=0")
+        measure_latency(rig, holos[:3], case.bits, 200_000)
+        base = measure_latency(rig, holos[: max(3, n // 2)], case.bits, 300_000)
+        out["baseline_unpaced_rx_to_commit_s"] = _stat(base["rx_to_commit_s"])
+    med_model = out["model_commit_s"]["median"]
+    med = out["measured_rx_to_commit_s"]["median"]
+    out["excess_over_model"] = med / med_model - 1.0
+    out["goals"] = {
+        "within_5pct_of_model": out["excess_over_model"] <= 0.05,
+        f"commit_le_{case.max_commit_s * 1e3:.0f}ms": med <= case.max_commit_s,
+    }
+    if case.min_poh_s is not None:
+        out["goals"][f"poh_ge_{case.min_poh_s:.0f}"] = out["poh_s"] >= case.min_poh_s
+    return out
+
+
+def print_table(rows: list[dict[str, Any]]) -> None:
+    hdr = (f"{'configuration':<20} {'naive':>7} {'model':>7} {'measured':>9} {'p90':>7} "
+           f"{'excess':>7} {'unpaced':>8} {'POH/s':>7} {'model':>7}  goals")
+    print(hdr)
+    print(f"{'':<20} {'ms':>7} {'ms':>7} {'ms':>9} {'ms':>7} {'':>7} {'ms':>8} {'meas.':>7} "
+          f"{'POH/s':>7}")
+    for r in rows:
+        goals = ", ".join(f"{k} {'ok' if v else 'MISSED'}" for k, v in r["goals"].items())
+        print(f"{r['case']:<20} {r['naive_s'] * 1e3:7.1f}"
+              f" {r['model_commit_s']['median'] * 1e3:7.2f}"
+              f" {r['measured_rx_to_commit_s']['median'] * 1e3:9.2f}"
+              f" {r['measured_rx_to_commit_s']['p90'] * 1e3:7.2f}"
+              f" {r['excess_over_model'] * 100:6.1f}%"
+              f" {r['baseline_unpaced_rx_to_commit_s']['median'] * 1e3:8.2f}"
+              f" {r['poh_s']:7.1f} {r['model_poh_s']:7.1f}  {goals}")
+
+
+def main(argv: list[str]) -> int:
+    ap = argparse.ArgumentParser(prog="python -m tools.bench can", description=__doc__)
+    ap.add_argument("--json", help="write the figures here")
+    ap.add_argument("--holograms", type=int, default=20, help="closed-loop runs per case")
+    ap.add_argument("--seconds", type=float, default=3.0, help="sustained-rate window")
+    ap.add_argument("--case", action="append", help="only these cases (by name prefix)")
+    args = ap.parse_args(argv)
+    cases = [c for c in CASES if not args.case or any(c.name.startswith(x) for x in args.case)]
+    rows = []
+    for case in cases:
+        print(f"measuring {case.name} ...", flush=True)
+        rows.append(run_case(case, args.holograms, args.seconds))
+    print_table(rows)
+    if args.json:
+        with open(args.json, "w", encoding="utf-8") as fh:
+            json.dump({"benchmark": "can", "cases": rows}, fh, indent=2)
+        print(f"wrote {args.json}")
+    return 0 if all(all(r["goals"].values()) for r in rows) else 1
