@@ -117,7 +117,10 @@ def test_kalman_errors_are_consistent_with_its_covariance() -> None:
 
 def test_timing_estimate_sets_the_horizon() -> None:
     loc = Locator(RIG, LocatorConfig())
-    stat = lambda s: m.LatencyStat(median_s=s, p90_s=s, count=10, source="measured")  # noqa: E731
+
+    def stat(s: float) -> m.LatencyStat:
+        return m.LatencyStat(median_s=s, p90_s=s, count=10, source="measured")
+
     loc.on_timing(m.TimingEstimate(t_dip=stat(0.05), t_trans=stat(0.08), frame_to_field=stat(0.13),
                                    defaults_used=False, window_s=30.0))
     out = None
@@ -271,3 +274,21 @@ def test_kalman_tracker_direct_use_and_gate() -> None:
     assert res.outcome == "started" and isinstance(res.estimate, Estimate)
     assert trk.gate(4) == pytest.approx(23.51, abs=0.01)  # χ²₄ at 0.9999
     assert prior_calibration(RIG).model().name == "jacobian"
+
+
+def test_a_particle_resting_off_the_trap_is_not_pulled_onto_it() -> None:
+    """PDMS rests ~2 mm above its focus (streaming, Table I). Held there for 3 s, the learnt
+    rest offset makes the prediction stay where the particle is: error < 30 µm, while the
+    first prediction (nothing learnt yet) is pulled toward the trap."""
+    trap = np.array([0.025, 0.025, 0.040])
+    rest = trap + np.array([0.0002, -0.0001, 0.002])
+    loc = Locator(RIG, LocatorConfig(tracker=TrackerConfig(accel_psd_m2_s3=1e-8)))
+    loc.on_trap(m.TrapCommand(trap_id=3, kind="focus", position_m=trap))
+    loc.on_applied(m.Applied(trap_id=3, ok=True, enabled=True, t_tx_start_ns=0, t_commit_ns=1))
+    first = feed(loc, 0, rest)[-1].prediction
+    assert np.linalg.norm(first.position_m - rest) > 5e-4
+    for k in range(1, 45):
+        out = feed(loc, k, rest)[-1]
+    assert out.state.held
+    assert np.linalg.norm(out.prediction.position_m - rest) < 30e-6
+    np.testing.assert_allclose(loc.kalman.hold_offset_m, rest - trap, atol=30e-6)

@@ -261,7 +261,7 @@ class Locator:
         state = m.ParticleState(
             position_m=est.position_m.copy(),
             velocity_m_s=np.clip(est.velocity_m_s, -10.0, 10.0),
-            covariance=est.P.copy(),
+            covariance=est.P[:6, :6].copy(),
             known_axes=known,
             cameras=cameras,
             method=method,

@@ -1,14 +1,17 @@
 """Track and predict the particle in {C_T}: a Kalman filter on pixel measurements, and the
 paper's three-frame predictor (Eq. 4) as the selectable baseline.
 
-The Kalman filter's state is [x, y, z, vx, vy, vz] (m, m/s). Its process model is
-continuous-time and linear:
+The Kalman filter's state is [p, v, b]: position, velocity (m, m/s) and the rest offset b
+(m) of a held particle from its trap. Its process model is continuous-time and linear:
 
 - free particle: constant velocity driven by white acceleration noise of spectral density
-  ``accel_psd`` (m²/s³), ẋ = v, v̇ = w;
+  ``accel_psd`` (m²/s³), ṗ = v, v̇ = w; b is kept (ḃ = w_b);
 - held particle (a trap is applied and the track is within ``hold_radius_m`` of it): a
-  critically damped pull toward the trap, v̇ = −ω² (p − p_trap) − 2 ζ ω v + w, so the known
-  trap position is an input of the process model.
+  critically damped pull toward where the particle rests, v̇ = −ω² (p − p_trap − b) − 2 ζ ω v
+  + w, so the known trap position is an input of the process model. b is where the particle
+  actually rests relative to the trap (PS ~0.2 mm off, PDMS ~2 mm above: acoustic streaming,
+  Table I); its prior is N(0, ``hold_offset_sigma_m``²) and the filter learns it from the
+  measurements while held.
 
 Both are discretised exactly (F = exp(A Δt), Q by Van Loan's method), so any frame interval
 works. Measurements are the image coordinates of whichever cameras saw the particle (2 or 4
@@ -51,6 +54,9 @@ class TrackerConfig:
         "hold_radius_m": (0.0, 1.0),
         "hold_natural_hz": (0.0, 1e3),
         "hold_damping_ratio": (0.0, 100.0),
+        "hold_offset_sigma_m": (1e-6, 0.1),
+        "hold_offset_psd_m2_s": (0.0, 1.0),
+        "hold_accel_psd_m2_s3": (0.0, 1e3),
     }
 
     pixel_sigma_px: float = 1.0  # detection noise per image coordinate, px
@@ -66,44 +72,55 @@ class TrackerConfig:
     hold_radius_m: float = 0.003  # within this of an applied trap the particle counts as held
     hold_natural_hz: float = 2.0  # ω / 2π of the trap pull in the held process model
     hold_damping_ratio: float = 1.0  # ζ of the trap pull
+    hold_offset_sigma_m: float = 0.003  # prior σ of the rest offset b from the trap
+    hold_offset_psd_m2_s: float = 1e-8  # random walk of b, m²/s
+    # The trap's pull is a rough model (stiffness, streaming): more process noise while held.
+    hold_accel_psd_m2_s3: float = 1e-5
 
 
 def _transition(
-    dt_s: float, accel_psd: float, pull_omega: float, damping: float
+    dt_s: float, accel_psd: float, pull_omega: float, damping: float, offset_psd: float = 0.0
 ) -> tuple[np.ndarray, np.ndarray]:
-    """Exact discretisation (F, Q) of ẋ = A x + L w over ``dt_s`` (Van Loan).
+    """Exact discretisation (F, Q), 9 × 9 over [p', v, b] with p' = p − p_trap, of
+    ẋ = A x + L w over ``dt_s`` (Van Loan).
 
-    A = [[0, I], [−ω² I, −2ζω I]] (ω = 0 gives constant velocity), L = [0; I], E[w wᵀ] = q I δ.
+    A = [[0, I, 0], [−ω² I, −2ζω I, ω² I], [0, 0, 0]] (ω = 0: constant velocity, b kept);
+    w: white acceleration q I on v and random walk q_b I on b.
     """
     I3 = np.eye(3)
     if pull_omega == 0.0:
         # Constant velocity: the closed form of the same integrals (no matrix exponential).
-        F = np.eye(6)
-        F[:3, 3:] = dt_s * I3
-        Q = np.zeros((6, 6))
+        F = np.eye(9)
+        F[:3, 3:6] = dt_s * I3
+        Q = np.zeros((9, 9))
         Q[:3, :3] = accel_psd * dt_s**3 / 3.0 * I3
-        Q[:3, 3:] = Q[3:, :3] = accel_psd * dt_s**2 / 2.0 * I3
-        Q[3:, 3:] = accel_psd * dt_s * I3
+        Q[:3, 3:6] = Q[3:6, :3] = accel_psd * dt_s**2 / 2.0 * I3
+        Q[3:6, 3:6] = accel_psd * dt_s * I3
+        Q[6:, 6:] = offset_psd * dt_s * I3
         return F, Q
-    A = np.zeros((6, 6))
-    A[:3, 3:] = I3
-    A[3:, :3] = -(pull_omega**2) * I3
-    A[3:, 3:] = -2.0 * damping * pull_omega * I3
-    LQL = np.zeros((6, 6))
-    LQL[3:, 3:] = accel_psd * I3
-    M = np.zeros((12, 12))
-    M[:6, :6] = -A
-    M[:6, 6:] = LQL
-    M[6:, 6:] = A.T
+    A = np.zeros((9, 9))
+    A[:3, 3:6] = I3
+    A[3:6, :3] = -(pull_omega**2) * I3
+    A[3:6, 3:6] = -2.0 * damping * pull_omega * I3
+    A[3:6, 6:] = pull_omega**2 * I3
+    LQL = np.zeros((9, 9))
+    LQL[3:6, 3:6] = accel_psd * I3
+    LQL[6:, 6:] = offset_psd * I3
+    M = np.zeros((18, 18))
+    M[:9, :9] = -A
+    M[:9, 9:] = LQL
+    M[9:, 9:] = A.T
     E = expm(M * dt_s)
-    F = E[6:, 6:].T
-    Q = F @ E[:6, 6:]
+    F = E[9:, 9:].T
+    Q = F @ E[:9, 9:]
     return F, 0.5 * (Q + Q.T)
 
 
 @dataclass
 class Estimate:
-    """A state estimate at ``t_ns``: x = [p, v] (m, m/s) and its 6 × 6 covariance."""
+    """A state estimate at ``t_ns``: x = [p, v] (m, m/s), or [p, v, b] for the Kalman
+    tracker (b: rest offset from the trap, m), and its covariance. ``P[:6, :6]`` is the
+    covariance of [p, v] that messages carry."""
 
     t_ns: int
     x: np.ndarray
@@ -116,7 +133,7 @@ class Estimate:
 
     @property
     def velocity_m_s(self) -> np.ndarray:
-        return self.x[3:]
+        return self.x[3:6]
 
 
 @dataclass(frozen=True)
@@ -162,14 +179,19 @@ class KalmanTracker:
         held = self.is_held(est.x)
         cfg = self.config
         omega = 2.0 * math.pi * cfg.hold_natural_hz if held else 0.0
-        F, Q = _transition(dt, cfg.accel_psd_m2_s3, omega, cfg.hold_damping_ratio)
+        q = cfg.hold_accel_psd_m2_s3 if held else cfg.accel_psd_m2_s3
+        F, Q = _transition(dt, q, omega, cfg.hold_damping_ratio, cfg.hold_offset_psd_m2_s)
+        shift = np.zeros(9)
         if held and self.trap_m is not None:
-            eq = np.concatenate([self.trap_m, np.zeros(3)])
-            x = eq + F @ (est.x - eq)
-        else:
-            x = F @ est.x
+            shift[:3] = self.trap_m  # the model is linear in p − p_trap
+        x = shift + F @ (est.x - shift)
         P = F @ est.P @ F.T + Q
         return Estimate(t_ns, x, 0.5 * (P + P.T), held)
+
+    @property
+    def hold_offset_m(self) -> np.ndarray:
+        """The learnt rest offset b from the trap (m); zero without a track."""
+        return np.zeros(3) if self.estimate is None else self.estimate.x[6:].copy()
 
     def predict(self, t_ns: int) -> Estimate | None:
         """The track's state at ``t_ns`` (a future time for a prediction); None without track."""
@@ -186,10 +208,11 @@ class KalmanTracker:
         x0 = solve_rows(model, uv, rows, self.prior_xyz_m)
         Jr = model.jacobian_at(x0)[list(rows)]
         info = Jr.T @ Jr / cfg.pixel_sigma_px**2 + np.eye(3) / cfg.prior_sigma_m**2
-        P = np.zeros((6, 6))
+        P = np.zeros((9, 9))
         P[:3, :3] = np.linalg.inv(info)
-        P[3:, 3:] = np.eye(3) * cfg.init_velocity_sigma_m_s**2
-        x = np.concatenate([x0, np.zeros(3)])
+        P[3:6, 3:6] = np.eye(3) * cfg.init_velocity_sigma_m_s**2
+        P[6:, 6:] = np.eye(3) * cfg.hold_offset_sigma_m**2
+        x = np.concatenate([x0, np.zeros(6)])
         return Estimate(t_ns, x, P, self.is_held(x))
 
     def gate(self, dim: int) -> float:
@@ -205,7 +228,7 @@ class KalmanTracker:
         pred = self.propagate(self.estimate, t_ns)
         idx = list(rows)
         y = np.asarray(uv, dtype=np.float64)[idx] - model.project(pred.x[:3])[idx]
-        H = np.zeros((len(idx), 6))
+        H = np.zeros((len(idx), 9))
         H[:, :3] = model.jacobian_at(pred.x[:3])[idx]
         R = np.eye(len(idx)) * self.config.pixel_sigma_px**2
         S = H @ pred.P @ H.T + R
@@ -238,7 +261,7 @@ class KalmanTracker:
         R = np.eye(len(y)) * cfg.pixel_sigma_px**2
         K = pred.P @ H.T @ np.linalg.inv(S)
         x = pred.x + K @ y
-        IKH = np.eye(6) - K @ H
+        IKH = np.eye(9) - K @ H
         P = IKH @ pred.P @ IKH.T + K @ R @ K.T  # Joseph form: stays symmetric positive
         self.estimate = Estimate(t_ns, x, 0.5 * (P + P.T), self.is_held(x))
         self.rejections_in_row = 0
