@@ -15,7 +15,7 @@ from common.acoustics.traps import synthesize
 from common.rig import load_rig
 from services.simulator.hydrophone import rotation_xyz
 from services.simulator.scenario import SCENARIO_DIR, load_scenario
-from services.simulator.twin import Twin
+from services.simulator.twin import Twin, UnstableError
 
 RIG = load_rig()
 FOCUS = np.array([0.025, 0.025, 0.040])
@@ -76,8 +76,8 @@ def test_pdms_released_above_focus_settles_and_stays_30s() -> None:
     """PDMS 700 µm (f1 < 0: drawn to the pressure maximum) released 5 mm above a single focus
     (common.acoustics' focus trap, Eq. 3) settles where the radiation force carries its weight
     (the axial equilibrium solved here from the shared Gor'kov force), and is still there 30 s
-    later."""
-    tw = twin("pdms700", "streaming.enabled=false")
+    later. At dt = 1 ms (ω·dt ≈ 1.06 laterally, still stable) to keep the test fast."""
+    tw = twin("pdms700", "streaming.enabled=false", "physics.dt_s=0.001")
     tw.apply_phases(synthesize("focus", tw.geom, FOCUS))
     tw.drop(FOCUS + np.array([0.0002, -0.0001, 0.005]), np.array([0.0, 0.0, -0.002]))
     tw.step(int(2.0 / tw.dt_s))
@@ -146,7 +146,7 @@ def test_streaming_lifts_the_equilibrium_by_the_drag_it_adds() -> None:
     """With Eckart streaming u_s = G |p|² ẑ (G written out here), the held particle sits where
     F_ac,z − W + β(|v−u|) u_s = 0 (drag of the upward flow on a particle at rest), i.e. higher
     than without streaming."""
-    ref = twin("pdms700", "streaming.enabled=false")
+    ref = twin("pdms700", "streaming.enabled=false", "physics.dt_s=0.001")
     ref.apply_phases(synthesize("focus", ref.geom, FOCUS))
     ref.drop(FOCUS + np.array([0.0, 0.0, 0.003]), np.zeros(3))
     ref.step(int(3.0 / ref.dt_s))
@@ -160,7 +160,7 @@ def test_streaming_lifts_the_equilibrium_by_the_drag_it_adds() -> None:
     # a scale that makes the streaming 5 mm/s where the particle is held without it
     scale = 0.005 / (gain_per_scale * held.pressure_pa**2)
     tw = twin("pdms700", "streaming.enabled=true", f"streaming.scale={scale!r}",
-              "streaming.cap_m_s=0.5")
+              "streaming.cap_m_s=0.5", "physics.dt_s=0.001")
     tw.apply_phases(synthesize("focus", tw.geom, FOCUS))
     tw.drop(FOCUS + np.array([0.0, 0.0, 0.003]), np.zeros(3))
     tw.step(int(3.0 / tw.dt_s))
@@ -215,3 +215,15 @@ def test_streaming_velocity_is_capped_and_vanishes_without_field() -> None:
     assert s.velocity_m_s(1e9)[2] == 0.02
     with pytest.raises(ValueError, match="outer_radius_m"):
         EckartStreaming.from_parameters(RIG, 25e-15, 0.03, 0.025, 1.0)
+
+
+def test_too_long_a_step_for_the_trap_is_detected() -> None:
+    """ω·dt > 2 diverges: with 10× the amplitude the focus is 100× stiffer laterally (ω·dt ≈
+    10 at 1 ms); the twin says so and removes the particle rather than fly it off."""
+    tw = twin("pdms700", "streaming.enabled=false", "physics.dt_s=0.001",
+              "array.amplitude_scale=10.0")
+    tw.apply_phases(synthesize("focus", tw.geom, FOCUS))
+    tw.drop(FOCUS + np.array([0.0001, 0.0, 0.0]), np.zeros(3))
+    with pytest.raises(UnstableError, match=r"physics\.dt_s"):
+        tw.step(500)
+    assert not tw.truth().present

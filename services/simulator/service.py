@@ -42,7 +42,7 @@ from common.keys import Topic
 from common.runtime import Service
 from services.simulator.cameras import CameraPair
 from services.simulator.scenario import load_scenario
-from services.simulator.twin import Twin
+from services.simulator.twin import Twin, UnstableError
 
 REPO = Path(__file__).resolve().parents[2]
 SERVICE = "simulator"
@@ -324,8 +324,11 @@ class SimulatorService(Service):
             to_trigger = max(1, math.ceil((next_trigger - clock) / dt - 1e-9))
             n = min(behind, batch, to_trigger)
             t0 = time.perf_counter()
-            with self.world_lock:
-                self.twin.step(n)
+            try:
+                with self.world_lock:
+                    self.twin.step(n)
+            except UnstableError as exc:
+                self.error(str(exc), counter="unstable")
             self.step_s.add((time.perf_counter() - t0) / n)
             clock_steps += n
             self.count("steps", n)

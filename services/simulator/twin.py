@@ -29,6 +29,11 @@ from services.simulator.scenario import Scenario
 from services.simulator.streaming import EckartStreaming
 
 _STREAMS = ("release", "hydrophone", "imaging")
+MAX_SPEED_M_S = 2.0  # far above any drop or trap speed (terminal speeds are mm/s)
+
+
+class UnstableError(RuntimeError):
+    """The fixed-step integration diverged (the step is too long for the trap's stiffness)."""
 
 
 def particle_of(scenario: Scenario) -> Particle:
@@ -171,12 +176,24 @@ class Twin:
         return force, u
 
     def step(self, n: int = 1) -> None:
-        """Advance ``n`` physics steps of ``dt_s`` (time runs with or without a particle)."""
+        """Advance ``n`` physics steps of ``dt_s`` (time runs with or without a particle).
+
+        Raises :class:`UnstableError` (and removes the particle) if the speed exceeds
+        ``MAX_SPEED_M_S``: the explicit trap force needs ω·dt < 2 (ω² = trap stiffness / mass;
+        a focus gives ω·dt ≈ 1.06 for PDMS at dt = 1 ms with the rig's amplitude)."""
         for _ in range(n):
             if self.state is not None:
                 self.state = step(
                     self.state, self.body, self.rig.tank, self.dt_s, self._environment
                 )
+                speed = float(np.linalg.norm(self.state.velocity_m_s))
+                if not speed <= MAX_SPEED_M_S:
+                    self.state = None
+                    raise UnstableError(
+                        f"physics unstable: |v| = {speed:.3g} m/s at physics.dt_s = "
+                        f"{self.dt_s!r} s (lower physics.dt_s or array.amplitude_scale); "
+                        "particle removed"
+                    )
             self.steps += 1
 
     @property
