@@ -6,13 +6,16 @@ wire with faults → emulated boards); the multi-process case is in test_can_ser
 
 from __future__ import annotations
 
+import can
 import numpy as np
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from common.can import protocol as p
+from common.can.bus import BusConfig, BusLink
 from common.can.emulator import EmulatorCore
 from common.can.faults import FaultConfig
+from common.can.frame import Frame
 from common.can.simbus import SimulatedLink
 from common.can.transfer import Sender, SenderConfig
 from common.can.wiretime import BusTiming
@@ -138,3 +141,42 @@ def test_board_of_another_tiling_refuses() -> None:
     sender = Sender(link, p.Tiling(20, 12, 2, 1), fmt, TIMING)  # gateway thinks 2 × 1
     res = sender.apply(np.zeros((12, 20), np.uint16), 8)
     assert not res.ok and "refused" in res.error
+
+
+class FlakyBus:
+    """A python-can-like bus whose first ``failures`` sends raise (ENOBUFS, bus-off ...), and
+    whose receive queue starts with an error frame."""
+
+    def __init__(self, failures: int, incoming: list) -> None:
+        self.failures, self.sent, self.incoming = failures, [], list(incoming)
+
+    def send(self, msg, timeout=None) -> None:
+        if self.failures:
+            self.failures -= 1
+            raise can.CanOperationError("Transmit buffer full", error_code=105)
+        self.sent.append(msg)
+
+    def recv(self, timeout=None):
+        return self.incoming.pop(0) if self.incoming else None
+
+    def shutdown(self) -> None:
+        pass
+
+
+def test_refused_sends_are_retried_then_reported() -> None:
+    cfg = BusConfig(send_retries=3, send_retry_wait_s=0.0)
+    link = BusLink(FlakyBus(2, []), cfg)
+    link.send(Frame(0x123, b"\x01"))  # two ENOBUFS, then through
+    assert link.send_retries_used == 2 and len(link.bus.sent) == 1
+    dead = BusLink(FlakyBus(100, []), cfg)
+    sender = Sender(dead, TILING, p.FrameFormat(), TIMING, SenderConfig())
+    res = sender.apply(np.zeros((TILING.ny, TILING.nx), np.uint16), 8)
+    assert not res.ok and "bus error" in res.error and "after 3 retries" in res.error
+
+
+def test_error_frames_are_counted_and_skipped() -> None:
+    error = can.Message(is_error_frame=True)
+    data = can.Message(arbitration_id=0x123, data=b"\x02", is_extended_id=False)
+    link = BusLink(FlakyBus(0, [error, data]), BusConfig())
+    assert link.recv(0.1) == Frame(0x123, b"\x02")
+    assert link.error_frames == 1

@@ -354,7 +354,7 @@ class FrameFormat:
     fd: bool = False
     brs: bool = True
 
-    def frame(self, arbitration_id: int, data: bytes, chunk: bool = False) -> Frame:
+    def frame(self, arbitration_id: int, data: bytes) -> Frame:
         """A frame in this format; in FD, control frames and ACKs are FD frames too (padded
         lengths are not needed: all their lengths are valid FD lengths)."""
         if self.fd:
@@ -409,7 +409,7 @@ def chunk_frames(layout: Layout, fmt: FrameFormat, board: int, stream: bytes) ->
         )
     padded = stream + bytes(n * size - len(stream))
     return [
-        fmt.frame(layout.chunk_id(first + k), padded[k * size : (k + 1) * size], chunk=True)
+        fmt.frame(layout.chunk_id(first + k), padded[k * size : (k + 1) * size])
         for k in range(n)
     ]
 

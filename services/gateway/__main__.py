@@ -26,6 +26,7 @@ from __future__ import annotations
 import sys
 import threading
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any, ClassVar
 
@@ -178,7 +179,7 @@ class Gateway(Service):
             else:
                 self.send(*item)
 
-    def _superseded_check(self) -> Any:
+    def _superseded_check(self) -> Callable[[], bool]:
         with self._arrival_lock:
             mark = self._arrivals
 
