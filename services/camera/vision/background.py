@@ -130,7 +130,7 @@ class BackgroundModel:
 
     def save(self, path: str | Path) -> None:
         """Write the model (image at the current gain, noise) as .npz."""
-        np.savez_compressed(Path(path), image=self.image * self.gain, noise_dn=self.noise_dn)
+        np.savez(Path(path), image=self.image * self.gain, noise_dn=self.noise_dn)
 
     # -- use ---------------------------------------------------------------------------
     def check_frame(self, frame: np.ndarray) -> None:
