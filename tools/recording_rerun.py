@@ -179,12 +179,17 @@ class RerunBridge:
     def blueprint(self) -> rrb.Blueprint:
         """Default layout: 3D scene, both camera previews, field slices, time series, logs."""
         r = self.root
+        ws_lo, ws_hi = np.asarray(self.rig.workspace.min_m), np.asarray(self.rig.workspace.max_m)
+        centre = (ws_lo + ws_hi) / 2
+        eye = centre + np.array([0.055, -0.065, 0.045])  # oblique, from the front right, above
         scene = rrb.Spatial3DView(
             name="scene {C_T}", origin=r,
             contents=[f"+ {r}/scene/**", f"+ {r}/locator/state/**",
                       f"+ {r}/locator/prediction/**", f"+ {r}/controller/trap/**",
                       f"+ {r}/simulator/truth/**", f"- {r}/locator/state/deviation_um/**",
                       f"- {r}/simulator/truth/real_time_factor"],
+            eye_controls=rrb.EyeControls3D(position=eye.tolist(), look_target=centre.tolist(),
+                                           eye_up=[0.0, 0.0, 1.0]),
         )
         cams = [rrb.Spatial2DView(name=f"camera {c}", origin=f"{r}/camera/{c}") for c in "HV"]
         field = [
@@ -206,6 +211,7 @@ class RerunBridge:
                 rrb.Vertical(rrb.Horizontal(*cams), series, logs, row_shares=[2, 2, 1]),
                 column_shares=[1, 1],
             ),
+            rrb.TimePanel(timeline="wall", play_state="following"),
             collapse_panels=True,
         )
 
@@ -224,9 +230,9 @@ class RerunBridge:
             for name in ("tank", "workspace"):
                 box = getattr(rig, name)
                 c, hs = _box(box.min_m, box.max_m)
-                self._log(f"{r}/scene/{name}", rr.Boxes3D(centers=[c], half_sizes=[hs],
-                                                          colors=COLOURS[name], labels=[name]),
-                          static=True)
+                self._log(f"{r}/scene/{name}", rr.Boxes3D(
+                    centers=[c], half_sizes=[hs], colors=COLOURS[name], labels=[name],
+                    fill_mode="majorwireframe", radii=0.0001), static=True)
 
     # -- dispatch -------------------------------------------------------------------------
     def handle(self, key: str, msg: Any, wall_ns: int | None = None) -> bool:

@@ -21,6 +21,7 @@ import argparse
 import signal
 import subprocess
 import sys
+import threading
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -86,6 +87,19 @@ class VizService(Service):
             sinks.append(rr.GrpcSink(a.viewer))
         self.rec.set_sinks(*sinks, default_blueprint=self.bridge.blueprint())
         self._last_status = -1e9
+        self._slicer = threading.Thread(target=self._slice_loop, name="field-slices",
+                                        daemon=True)
+
+    def _slice_loop(self) -> None:
+        """Field slices on their own thread: seconds of propagator work must not hold up the
+        status polls or the message handlers."""
+        while not self.stop_event.wait(0.05):
+            try:
+                if self.bridge.log_field_slices():
+                    self.count("field_slices")
+            except Exception as exc:
+                self.log.exception("field slices failed")
+                self.error(f"field slices failed: {type(exc).__name__}: {exc}")
 
     def _on(self, key: str) -> Any:
         def handler(msg: Any) -> None:
@@ -116,6 +130,7 @@ class VizService(Service):
         for service, topic, cls in plain:
             key = k.topic(service, topic)
             self.subscribe(key, cls, self._on(key))
+        self._slicer.start()
         self.log.info("bridging %s to %s", k.root,
                       " and ".join(x for x in (self.args.save, self.args.viewer) if x))
 
@@ -140,14 +155,14 @@ class VizService(Service):
             # runtime replies on query.key_expr), so the default would keep only one
             self.session.get(self.keys.all_status(), self._on_status_reply, timeout=1.0,
                              consolidation=zenoh.ConsolidationMode.NONE)
-        if self.bridge.log_field_slices():
-            self.count("field_slices")
 
     def details(self) -> Any:
         return {"save": self.args.save, "viewer": self.args.viewer,
                 "entities": len(self.bridge.logged)}
 
     def teardown(self) -> None:
+        if self._slicer.is_alive():
+            self._slicer.join(timeout=30.0)
         self.rec.flush(timeout_sec=10.0)
         self.rec.disconnect()
         self.log.info("recording flushed (%d entities, %d logs)", len(self.bridge.logged),
