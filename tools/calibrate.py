@@ -272,7 +272,13 @@ class LoopBackend:
     def __init__(self, rig: RigConfig, connect: list[str] | None, timeout_s: float,
                  frames: int) -> None:
         from common.zsession import open_session
+        from services.simulator.client import SimulatorClient
 
+        if getattr(m, "HydrophoneReading", None) is None:
+            raise CalibrationError(
+                "common.messages has no HydrophoneReading message: the simulator's hydrophone "
+                "queryable cannot be read yet"
+            )
         self.rig = rig
         self.keys = Keys(rig.name)
         self.timeout_s = timeout_s
@@ -300,15 +306,12 @@ class LoopBackend:
         self._stop = threading.Event()
         self._beat = threading.Thread(target=self._heartbeats, daemon=True)
         self._beat.start()
-        from services.simulator.client import SimulatorClient
-
         self.sim = SimulatorClient(self.session, self.keys, timeout_s)
-        if getattr(m, "HydrophoneReading", None) is None:
-            raise CalibrationError(
-                "common.messages has no HydrophoneReading message: the simulator's hydrophone "
-                "queryable cannot be read yet"
-            )
-        self._learn_backgrounds()
+        try:
+            self._learn_backgrounds()
+        except BaseException:
+            self.close()
+            raise
 
     # -- subscriptions -----------------------------------------------------------------
     def _on_applied(self, sample: Any) -> None:
