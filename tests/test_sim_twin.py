@@ -11,6 +11,7 @@ from scipy.optimize import brentq
 
 from common.acoustics.field import pressure, pressure_derivatives
 from common.acoustics.gorkov import force_from_derivatives, gorkov_force
+from common.acoustics.trapmetrics import equilibrium
 from common.acoustics.traps import synthesize
 from common.rig import load_rig
 from services.simulator.hydrophone import rotation_xyz
@@ -97,6 +98,26 @@ def test_pdms_released_above_focus_settles_and_stays_30s() -> None:
     assert t.force_n[2] == pytest.approx(tw.particle.net_weight_n(RIG.medium), rel=1e-3)
     assert np.linalg.norm(t.velocity_m_s) < 1e-6
     assert not t.on_bottom
+
+
+def test_ps_released_in_octahedron_settles_at_its_equilibrium_and_stays_30s() -> None:
+    """PS 400 µm (f1 > 0: pushed out of high pressure) released 0.5 mm above the centre of
+    common.acoustics' octahedral trap (inside the six vertices, 1.2 mm out) falls into the
+    trap's equilibrium (found by common.acoustics.trapmetrics, a Newton search on the shared
+    force) and stays there for 30 s."""
+    tw = twin("ps400")
+    phases = synthesize("octahedron", tw.geom, FOCUS)
+    tw.apply_phases(phases)
+    eq, stable = equilibrium(tw.geom, phases, FOCUS, tw.particle, RIG.medium,
+                             tw.field.amplitude_pa_m)
+    assert stable
+    tw.drop(FOCUS + np.array([0.0, 0.0, 0.0005]), np.array([0.0, 0.0, -0.002]))
+    tw.step(int(3.0 / tw.dt_s))
+    settled = tw.truth().position_m
+    np.testing.assert_allclose(settled, eq, atol=5e-6)
+    tw.step(int(30.0 / tw.dt_s))
+    t = tw.truth()
+    assert np.linalg.norm(t.position_m - settled) < 5e-6 and not t.on_bottom
 
 
 def test_array_off_particle_falls_to_bottom() -> None:
