@@ -20,7 +20,10 @@ Keys (all from ``common.keys``; ``<r>`` = ``acoustrap/<rig>``):
 Pacing: the physics runs in fixed steps locked to the wall clock (monotonic). When it falls
 behind, it runs without sleeping; frames whose trigger is more than ``max_lag_s`` late are not
 rendered (counted as ``frames_late``) so that the physics catches up; physics is never
-skipped. Status details and ``SimTruth.real_time_factor`` say how far behind it is.
+skipped. If the lag still exceeds ``resync_s`` the simulated clock is re-aligned to the wall
+clock (counted as ``resyncs``, logged): simulated time then runs on from where it was, so
+holograms and frames stay consistent with each other. Status details (``lag_s``,
+``real_time_factor``) and ``SimTruth.real_time_factor`` say how far behind it is.
 """
 
 from __future__ import annotations
@@ -60,12 +63,14 @@ class SimulatorConfig:
     drop_on_start: release a particle as soon as the service runs.
     shm_mb: size of each camera's Zenoh shared-memory pool, MB.
     max_lag_s: triggers later than this behind the wall clock are not rendered.
+    resync_s: a lag beyond this re-aligns the simulated clock to the wall clock.
     batch_s: simulated time advanced per hold of the world's lock (keeps queries responsive).
     """
 
     RULES: ClassVar[dict[str, Any]] = {
         "shm_mb": (0, 4096),
         "max_lag_s": (0.0, 60.0),
+        "resync_s": (0.01, 3600.0),
         "batch_s": (0.001, 1.0),
     }
     scenario: str = "deploy/scenarios/example.toml"
@@ -73,6 +78,7 @@ class SimulatorConfig:
     drop_on_start: bool = False
     shm_mb: int = 64
     max_lag_s: float = 0.25
+    resync_s: float = 1.0
     batch_s: float = 0.01
 
 
@@ -315,6 +321,13 @@ class SimulatorService(Service):
                 if len(window) >= 2 and window[-1][0] > window[0][0]:
                     self.rtf = (window[-1][1] - window[0][1]) / (window[-1][0] - window[0][0])
                 self.lag_s = now - clock
+                continue
+            if now - clock > self.cfg.resync_s:
+                slip = now - clock
+                origin += slip
+                wall_origin_ns += round(slip * 1e9)
+                self.error(f"{slip:.3f} s behind the wall clock: simulated clock re-aligned",
+                           counter="resyncs")
                 continue
             behind = int((now - clock) / dt)
             if behind <= 0:
