@@ -72,6 +72,7 @@ class SimulatorClient:
             params["remove"] = "1"
         expected = getattr(m, "HydrophoneReading", None)
         if expected is None:
-            # Let the simulator say what is missing (it answers with an error reply).
-            self._get(TOPIC_HYDROPHONE, params, m.SimTruth)
+            raise SimulatorError(
+                "hydrophone: common.messages has no HydrophoneReading message yet"
+            )
         return self._get(TOPIC_HYDROPHONE, params, expected)
