@@ -338,7 +338,10 @@ class RerunBridge:
 
     # -- array --------------------------------------------------------------------------------
     def _hologram(self, key: str, msg: m.Hologram) -> None:
-        self._log(f"{key}/image", rr.Image(phase_image(msg.levels, msg.bits)))
+        if msg.enabled:
+            self._log(f"{key}/image", rr.Image(phase_image(msg.levels, msg.bits)))
+        else:  # the array is off: no phases to show
+            self._log(f"{key}/image", rr.Clear(recursive=False))
         self._log(f"{key}/events", rr.TextLog(
             f"hologram #{msg.trap_id} {msg.kind} {'on' if msg.enabled else 'off'}"))
         self._pending_hologram = (key, msg)
