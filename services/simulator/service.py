@@ -65,6 +65,8 @@ class SimulatorConfig:
     max_lag_s: triggers later than this behind the wall clock are not rendered.
     resync_s: a lag beyond this re-aligns the simulated clock to the wall clock.
     batch_s: simulated time advanced per hold of the world's lock (keeps queries responsive).
+    wake_s: when caught up, the loop sleeps this long (or to the next trigger) and then runs
+        the steps due in one batch (fewer wake-ups; the physics trails the wall clock by ≤ this).
     """
 
     RULES: ClassVar[dict[str, Any]] = {
@@ -72,6 +74,7 @@ class SimulatorConfig:
         "max_lag_s": (0.0, 60.0),
         "resync_s": (0.01, 3600.0),
         "batch_s": (0.001, 1.0),
+        "wake_s": (0.0, 0.05),
     }
     scenario: str = "deploy/scenarios/example.toml"
     cameras: bool = True
@@ -80,6 +83,7 @@ class SimulatorConfig:
     max_lag_s: float = 0.25
     resync_s: float = 1.0
     batch_s: float = 0.01
+    wake_s: float = 0.004
 
 
 class QueryError(ValueError):
@@ -331,7 +335,7 @@ class SimulatorService(Service):
                 continue
             behind = int((now - clock) / dt)
             if behind <= 0:
-                wake = min(clock + dt, next_trigger)
+                wake = min(clock + max(dt, self.cfg.wake_s), next_trigger)
                 self.stop_event.wait(max(0.0, wake - (time.monotonic() - origin)))
                 continue
             to_trigger = max(1, math.ceil((next_trigger - clock) / dt - 1e-9))
