@@ -152,9 +152,13 @@ class System:
         flags = ["--connect", self.rig.endpoint, *self.rig._rig_flags(), *args]
         if instance is not None:
             flags += ["--instance", instance]
+        if service == "camera" and not script.exists():
+            flags += ["--camera", instance or "H"]
         name = f"{service}-{instance}" if instance else service
         if script.exists():
-            argv = ["bash", str(script), *flags]
+            # camera.sh takes the camera (H|V) as its first argument
+            first = [instance] if service == "camera" and instance else []
+            argv = ["bash", str(script), *first, *flags]
         else:
             argv = [sys.executable, "-m", f"services.{service}", *flags]
         proc = self.rig.spawn(name, argv)
