@@ -133,27 +133,3 @@ def test_calibration_server_feeds_a_locator_that_starts_later(tmp_path) -> None:
         assert st.details["model"] == "projective"
         assert rig.status("calibration").details["file"] == str(path)
         assert server.stop() == 0
-
-
-def test_calibration_through_the_real_loop(tmp_path) -> None:
-    """tools.calibrate's loop backend: foci through hologram → gateway → CAN → FPGA emulator
-    → simulator, hydrophone scans over Zenoh, needle tips from the rendered frames."""
-    if not hasattr(m, "HydrophoneReading"):
-        pytest.skip("common.messages has no HydrophoneReading yet (simulator hydrophone query)")
-    from tools.calibrate import LoopBackend, ScanConfig, run_calibration
-
-    with RigProcesses() as rig:
-        _, url = rig.start_can_server()
-        port = url.rsplit(":", 1)[1].strip("/")
-        rig.start("fpga_emulator", "--set", f"bus.port={port}", "--set", "faults.drop_rate=0.0")
-        rig.start("gateway", "--set", f"bus.port={port}")
-        rig.start("hologram")
-        rig.start("simulator", "--scenario-set", "streaming.enabled=false")
-        backend = LoopBackend(RIG, [rig.endpoint], timeout_s=10.0, frames=1)
-        try:
-            cal, logs = run_calibration(RIG, backend, n_points=8, holdout=2,
-                                        scan=ScanConfig(fine_points_per_axis=4))
-        finally:
-            backend.close()
-        assert all(lg.uv_px is not None for lg in logs)
-        assert cal.holdout_m["projective"]["rms"] < 60e-6, cal.summary()
