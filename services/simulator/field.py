@@ -25,7 +25,8 @@ directivity zero. The anchor therefore also takes the exact p, ∇p, ∇∇p at 
 
     X(r0 + δ) ≈ X_exact(r0) + [X_exp(δ) − X_exp(0)]     for X = p, ∇p, ∇∇p,
 
-exact at the anchor, with an error that grows about linearly with |δ| (≈ 0.035 % of the
+exact at the anchor (the expansion itself runs in float32; see ``_expansion``), with an error
+that grows about linearly with |δ| (≈ 0.035 % of the
 force per µm near a focus). The anchor is renewed when |δ| > ``reanchor_m`` (50 µm: force
 within 2 % of ``gorkov_force``, tested), when the hologram changes, and when the particle has
 come to (near) rest, slower than ~0.1 mm/s, more than 2 µm from it, so that a held particle
@@ -38,7 +39,6 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from common.acoustics.fastmath import sin_cos
 from common.acoustics.field import (
     pressure,
     pressure_derivatives,
@@ -63,9 +63,10 @@ _HESS_PAIRS = ((0, 0), (0, 1), (0, 2), (1, 1), (1, 2), (2, 2))
 class _Anchor:
     """The expansion's cache: valid for one hologram and a ball of radius reanchor_m."""
 
-    origin_m: np.ndarray  # r0 (3,)
-    offsets_m: np.ndarray  # r0 − c_i, (3, N): components in rows (contiguous)
+    origin_m: np.ndarray  # r0 (3,), float64
+    offsets_m: np.ndarray  # r0 − c_i, (3, N): components in rows (contiguous); float32 below
     dist_m: np.ndarray  # |r0 − c_i| (N,)
+    dist2_m2: np.ndarray  # |r0 − c_i|² (N,)
     coeff_re: np.ndarray  # Re c_i · |r0 − c_i| (N,), Pa·m
     coeff_im: np.ndarray  # Im c_i · |r0 − c_i| (N,), Pa·m
     moments: np.ndarray  # (10, N) scratch: [1, k n (3), k² n_a n_b (6, _HESS_PAIRS)]
@@ -139,11 +140,13 @@ class AppliedField:
         d = x[None, :] - self.geom.centres_m
         r = np.sqrt(np.einsum("nc,nc->n", d, d))
         n_el = r.shape[0]
-        moments = np.empty((10, n_el))
+        f32 = np.float32
+        moments = np.empty((10, n_el), dtype=f32)
         moments[0] = 1.0
         a = _Anchor(
-            x.copy(), np.ascontiguousarray(d.T), r, c.real * r, c.imag * r, moments,
-            np.empty((2, n_el)), np.zeros(10, dtype=complex),
+            x.copy(), np.ascontiguousarray(d.T, dtype=f32), r.astype(f32), (r * r).astype(f32),
+            (c.real * r).astype(f32), (c.imag * r).astype(f32), moments,
+            np.empty((2, n_el), dtype=f32), np.zeros(10, dtype=complex),
         )
         p, g, h = pressure_derivatives(self.geom, self.phases, x[None, :], self.amplitude_pa_m)
         assert h is not None
@@ -154,13 +157,21 @@ class AppliedField:
 
     def _expansion(self, a: _Anchor, delta: np.ndarray) -> np.ndarray:
         """[p, ∇p, ∇∇p (_HESS_PAIRS)] (10,) complex at r0 + δ from the frozen-directivity
-        terms c_i (r_i0 / r_i) exp(−i k (r_i − r_i0)) (module docstring)."""
-        k = self.geom.wavenumber_rad_m
-        dv = a.offsets_m + delta[:, None]  # (3, N)
-        r = np.sqrt(dv[0] * dv[0] + dv[1] * dv[1] + dv[2] * dv[2])
-        inv_r = 1.0 / r
-        # |θ| ≤ k |δ| ≲ 0.5 rad: float32 SIMD sin/cos (abs. error ≤ 2e-7, common.acoustics)
-        sin, cos = sin_cos(k * (r - a.dist_m))
+        terms c_i (r_i0 / r_i) exp(−i k (r_i − r_i0)) (module docstring).
+
+        Evaluated in float32 (numpy's SIMD path, ~2× faster): r_i − r_i0 is formed as
+        (2 d_i·δ + |δ|²) / (r_i + r_i0), exact to float32 rounding of the *change* (~1e-7
+        relative), so the phase error is ~1e-7 rad; the ten sums carry ~1e-6 relative error,
+        and the anchor's correction is formed through the same path, so it cancels at r0."""
+        f32 = np.float32
+        k = f32(self.geom.wavenumber_rad_m)
+        d = delta.astype(f32)
+        dv = a.offsets_m + d[:, None]  # (3, N)
+        u = f32(2.0) * (d @ a.offsets_m) + d @ d  # |r − c_i|² − |r0 − c_i|²
+        r = np.sqrt(a.dist2_m2 + u)
+        inv_r = f32(1.0) / r
+        theta = k * (u / (r + a.dist_m))  # k (r_i − r_i0), |θ| ≤ k |δ| ≲ 0.5 rad
+        sin, cos = np.sin(theta), np.cos(theta)
         cr, ci = a.coeff_re * inv_r, a.coeff_im * inv_r
         w = a.work  # c e^{−iθ} = (cr cos θ + ci sin θ) + i (ci cos θ − cr sin θ)
         np.multiply(cr, cos, out=w[0])
@@ -171,7 +182,7 @@ class AppliedField:
         np.multiply(dv, k * inv_r, out=mom[1:4])  # k n_i
         for j, (ia, ib) in enumerate(_HESS_PAIRS):
             np.multiply(mom[1 + ia], mom[1 + ib], out=mom[4 + j])
-        m = w @ mom.T  # (2, 10)
+        m = (w @ mom.T).astype(float)  # (2, 10)
         s = m[0] + 1j * m[1]
         s[1:4] *= -1j  # ∇ e^{−ikr} = −i k n e^{−ikr}
         s[4:] *= -1.0  # ∇∇ e^{−ikr} ≈ −k² n nᵀ e^{−ikr}
