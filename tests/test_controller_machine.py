@@ -379,6 +379,15 @@ def confirming(mc: TrappingMachine, material: str = "positive") -> m.TrapCommand
     return cmd
 
 
+def test_an_unseen_held_particle_keeps_its_trap():
+    mc = machine(lost_after_s=0.5, hold_lost_after_s=2.0)
+    confirming(mc)
+    assert mc.tick(now(4) + 10**9).states == []  # 1 s unseen: beyond lost_after_s, still in
+    out = mc.tick(now(4) + 2_100_000_000)
+    assert [s.state for s in out.states] == [LOST, ACQUIRING]
+    assert out.traps == [] and "trap kept on" in out.states[0].reason
+
+
 def test_zone_exit_has_hysteresis():
     mc = machine(servo=False, leave_factor=1.5)
     cmd = confirming(mc)

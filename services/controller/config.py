@@ -24,6 +24,7 @@ class ControllerConfig:
         "rest_speed_m_s": (0.0, 1.0),
         "confirm_s": (0.0, 60.0),
         "lost_after_s": (0.01, 60.0),
+        "hold_lost_after_s": (0.01, 600.0),
         "placing_timeout_s": (0.01, 600.0),
         "max_attempts": (1, 1000),
         "heartbeat_hz": (0.1, 1000.0),
@@ -51,11 +52,15 @@ class ControllerConfig:
     leave_factor: float = 1.5
     rest_speed_m_s: float = 0.001  # "at rest": estimated speed below this (m/s)
     confirm_s: float = 0.5  # in the zone and at rest this long → holding (s)
-    lost_after_s: float = 0.6  # no particle state this long while trapping → lost (s)
+    lost_after_s: float = 0.6  # no particle state this long while placing → lost (s)
+    # No state this long while confirming/holding → lost, but the trap stays on: a particle
+    # that is held and merely unseen (frames late under load) would fall if it were switched
+    # off; re-acquisition then places the next trap where it is seen again.
+    hold_lost_after_s: float = 2.0
     placing_timeout_s: float = 3.0  # placing that never reaches the zone → lost (s)
-    max_attempts: int = 3  # placements before giving up (state "failed")
+    max_attempts: int = 5  # placements before giving up (state "failed")
     require_applied: bool = True  # the zone is around the trap the gateway reports applied
-    off_on_retry: bool = True  # switch the array off when a placement is lost
+    off_on_retry: bool = True  # switch the array off when a placement is lost (not on silence)
     heartbeat_hz: float = 5.0  # Heartbeat rate for the gateway's watchdog
     # In fault with the hologram service gone an "off" command cannot reach the array: stop
     # the heartbeat so that the gateway's watchdog switches the array off.

@@ -10,8 +10,9 @@ States and transitions::
     acquiring ──acquire_frames consecutive stereo states (consecutive triggers)──► placing
     placing ──particle inside the zone of the applied trap──► confirming
     confirming ──in the zone and slower than rest_speed for confirm_s──► holding
-    placing / confirming / holding ──lost (no state for lost_after_s, left the zone,
-        placing timed out, the strategy's path misses)──► lost ──► acquiring (retry)
+    placing / confirming / holding ──lost (no state for lost_after_s while placing or
+        hold_lost_after_s while confirming/holding, left the zone, placing timed out, the
+        strategy's path misses)──► lost ──► acquiring (retry)
         or, after max_attempts placements, ──► failed (array off, reason kept)
     any armed state ──a dependency's liveliness token gone──► fault (array off) ──all
         back──► armed
@@ -225,14 +226,15 @@ class TrappingMachine:
         if pred is not None and pred.trace.trigger_id >= (self.last_trigger or 0):
             self._decide(pred, now_ns, out)
 
-    def _lose(self, why: str, now_ns: int, out: Output) -> None:
+    def _lose(self, why: str, now_ns: int, out: Output, keep_trap: bool = False) -> None:
+        """Lost: retry (array off unless ``keep_trap``) or, out of attempts, fail (off)."""
         self._go(LOST, why, now_ns, out)
         if self.attempts >= self.cfg.max_attempts:
             self._off(out)
             self._restart_acquisition()
             self._go(FAILED, f"gave up after {self.attempts} attempts; last: {why}", now_ns, out)
             return
-        if self.cfg.off_on_retry:
+        if self.cfg.off_on_retry and not keep_trap:
             self._off(out)
         self._restart_acquisition()
         self._go(ACQUIRING, f"retry after: {why}", now_ns, out)
@@ -455,8 +457,11 @@ class TrappingMachine:
         """Time-outs: no particle state for lost_after_s, placing for too long."""
         out = Output()
         silent_s = (now_ns - self.last_seen_ns) * 1e-9 if self.last_seen_ns else 0.0
-        if self.state in TRAPPING and silent_s > self.cfg.lost_after_s:
-            self._lose(f"no particle state for {silent_s:.2f} s", now_ns, out)
+        held = self.state in (CONFIRMING, HOLDING)
+        limit = self.cfg.hold_lost_after_s if held else self.cfg.lost_after_s
+        if self.state in TRAPPING and silent_s > limit:
+            self._lose(f"no particle state for {silent_s:.2f} s"
+                       + (" (trap kept on)" if held else ""), now_ns, out, keep_trap=held)
         elif (
             self.state == PLACING
             and (now_ns - self.placing_since_ns) * 1e-9 > self.cfg.placing_timeout_s
