@@ -177,3 +177,42 @@ def test_camera_service_on_the_simulators_frames():
                 assert det.t_dip_ns > 0
         assert len(errs) >= 8
         assert max(errs) < 0.3
+
+
+@pytest.mark.integration
+def test_camera_service_reports_a_missing_source_and_connects_when_it_appears(tmp_path):
+    """A recording folder that does not exist yet: state 'reconnecting' with the error in
+    the status; once it appears the service connects, detects, and reports the end."""
+    cam = make_synthetic_camera(RIG, "V", RenderSettings(snr=30.0), seed=13,
+                                background_frames=1)
+    staging = tmp_path / "staging"
+    staging.mkdir()
+    cv2.imwrite(str(staging / "f0.png"), render_frame(cam.sim, Scene(), cam.rng))
+    truths = []
+    for k, (_, image, truth) in enumerate(falling_track(cam, RIG, 3), start=1):
+        cv2.imwrite(str(staging / f"f{k}.png"), image)
+        truths.append(truth)
+    folder = tmp_path / "recording"
+    keys = Keys("sim")
+    with RigProcesses() as rig:
+        rig.start("camera", "--camera", "V", "--set", "source=files",
+                  "--set", f"files.path={folder}", "--set", "files.fps=5",
+                  "--set", "reconnect_s=0.2", instance="V")
+        det_q = rig.subscribe(keys.topic("camera", Topic.DETECTION, "V"), m.Detection)
+        st = wait_for(lambda: (s := rig.status("camera", "V")).state == "reconnecting" and s,
+                      timeout=10, what="state 'reconnecting'")
+        assert st.counters.get("source_errors", 0) >= 1 and "not found" in st.last_error
+        staging.rename(folder)  # appears at once, complete
+        # trigger ids count the files in name order: f0 (empty) is 1, f1 is 2, ...; a frame
+        # may be dropped (latest wins) while the first one seeds the background model
+        seen = 0
+        while seen < len(truths) + 1:
+            det = get_queue(det_q, 20, "detection")
+            seen = det.trace.trigger_id
+            if seen == 1:
+                assert not det.found
+                continue
+            truth = truths[seen - 2]
+            assert det.found and math.hypot(det.u - truth.u, det.v - truth.v) < 0.5
+        wait_for(lambda: rig.status("camera", "V").state == "end of recording", timeout=10,
+                 what="state 'end of recording'")
