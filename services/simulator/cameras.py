@@ -71,6 +71,8 @@ class CameraPair:
             for i, name in enumerate(CAMERA_NAMES)
         }
         self.distractors: tuple[Distractor, ...] = ()
+        self._buffers = {name: np.empty(cam.shape, dtype=np.uint8)
+                         for name, cam in self.cameras.items()}
 
     def new_episode(self, rng: np.random.Generator) -> None:
         """Draw this episode's distractors."""
@@ -101,12 +103,17 @@ class CameraPair:
             exposure_s=self.imaging.exposure_s,
         )
 
-    def shoot(self, scene: Scene, rng: np.random.Generator) -> list[Shot]:
-        """Render both cameras' frames of ``scene`` (a lost frame is not rendered)."""
+    def shoot(
+        self, scene: Scene, rng: np.random.Generator, reuse: bool = False
+    ) -> list[Shot]:
+        """Render both cameras' frames of ``scene`` (a lost frame is not rendered). With
+        ``reuse`` the images live in buffers of this pair, valid until the next call (saves a
+        fresh 5 MB allocation per frame in the service, which publishes them at once)."""
         shots = []
         for name, cam in self.cameras.items():
             if self.imaging.frame_drop_rate > 0 and rng.random() < self.imaging.frame_drop_rate:
                 shots.append(Shot(name, None))
                 continue
-            shots.append(Shot(name, render_frame(cam, scene, rng)))
+            out = self._buffers[name] if reuse else None
+            shots.append(Shot(name, render_frame(cam, scene, rng, out=out)))
         return shots

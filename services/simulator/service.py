@@ -17,9 +17,12 @@ Keys (all from ``common.keys``; ``<r>`` = ``acoustrap/<rig>``):
   ``<r>/simulator/hydrophone[?x=&y=&z=]`` move the stage (stage coordinates, m) and read the
   pressure amplitude → ``HydrophoneReading``; ``?remove=1`` takes the needle out of the tank.
 
-Pacing: the physics runs in fixed steps locked to the wall clock (monotonic). When it falls
-behind, it runs without sleeping; frames whose trigger is more than ``max_lag_s`` late are not
-rendered (counted as ``frames_late``) so that the physics catches up; physics is never
+Pacing: the physics runs in fixed steps locked to the wall clock (monotonic). At each trigger
+the physics thread takes the scene (the world at the trigger time) and hands it to a render
+thread, which renders and publishes both frames while the physics goes on; a trigger whose
+scene the render thread has not taken when the next one comes is dropped (latest wins,
+counted as ``frames_late``). When the physics falls behind it runs without sleeping; triggers
+more than ``max_lag_s`` late are not rendered either (``frames_late``); physics is never
 skipped. If the lag still exceeds ``resync_s`` the simulated clock is re-aligned to the wall
 clock (counted as ``resyncs``, logged): simulated time then runs on from where it was, so
 holograms and frames stay consistent with each other. Status details (``lag_s``,
@@ -42,7 +45,7 @@ import zenoh
 
 from common import messages as m
 from common.keys import Topic
-from common.runtime import Service
+from common.runtime import LatestSlot, Service
 from services.simulator.cameras import CameraPair
 from services.simulator.scenario import load_scenario
 from services.simulator.twin import Twin, UnstableError
@@ -180,6 +183,8 @@ class SimulatorService(Service):
         self.publish_s = RunningStat()
         self.step_s = RunningStat()
         self.hydrophone_msg = getattr(m, "HydrophoneReading", None)
+        self.render_slot = LatestSlot(on_drop=lambda: self.count("frames_late", 2))
+        self._slots.append(self.render_slot)  # closed by the runtime on shutdown
 
         self.subscribe(self.keys.topic("fpga", Topic.ARRAY), m.ArrayState, self.on_array)
         k = self.keys
@@ -194,6 +199,8 @@ class SimulatorService(Service):
             self.twin.dt_s, "on" if cfg.cameras else "off",
         )
         self._spawn(self.loop, "physics")
+        if self.camera_pair is not None:
+            self._spawn(self.render_loop, "render")
 
     # -- Zenoh handlers ----------------------------------------------------------------------
     def on_array(self, msg: m.ArrayState) -> None:
@@ -351,39 +358,57 @@ class SimulatorService(Service):
             self.count("steps", n)
 
     def trigger(self, capture_ns: int, late_s: float) -> None:
-        """One common trigger: render and publish both frames (unless too late), and truth."""
+        """One common trigger: hand the scene to the render thread (unless too late); truth."""
         self.trigger_id += 1
         with self.world_lock:
             truth = self.truth_message()
             scene = self.camera_pair.scene(self.twin) if self.camera_pair is not None else None
-        if scene is not None and self.camera_pair is not None:
+        if scene is not None:
             if late_s > self.cfg.max_lag_s:
                 self.count("frames_late", len(self.frame_pubs))
             else:
-                t0 = time.perf_counter()
-                shots = self.camera_pair.shoot(scene, self.twin.rng["imaging"])
-                self.render_s.add((time.perf_counter() - t0) / max(1, len(shots)))
-                trace = m.Trace(
-                    trigger_id=self.trigger_id,
-                    capture_ns=capture_ns,
-                    stamps=[m.Stamp(stage="capture", host=m.HOST, t_ns=capture_ns)],
-                )
-                for shot in shots:
-                    if shot.image is None:
-                        self.count("frames_dropped")
-                        continue
-                    t1 = time.perf_counter()
-                    self.frame_pubs[shot.camera].put(
-                        m.CameraFrame(
-                            camera=shot.camera,
-                            image=shot.image,
-                            exposure_s=self.scenario.imaging.exposure_s,
-                            trace=trace.stamped("simulator"),
-                        )
-                    )
-                    self.publish_s.add(time.perf_counter() - t1)
-                    self.count("frames_published")
+                self.render_slot.put((self.trigger_id, capture_ns, scene))
         self.truth_pub.put(truth)
+
+    def render_loop(self) -> None:
+        """Render and publish both cameras' frames of the newest trigger's scene."""
+        assert self.camera_pair is not None
+        while not self.stop_event.is_set():
+            ok, item = self.render_slot.take(timeout=0.2)
+            if not ok:
+                continue
+            trigger_id, capture_ns, scene = item
+            try:
+                self.publish_frames(trigger_id, capture_ns, scene)
+            except Exception as exc:  # a render or publish failure must not stop the cameras
+                self.log.exception("frame %d failed", trigger_id)
+                self.error(f"frame {trigger_id} failed: {type(exc).__name__}: {exc}")
+
+    def publish_frames(self, trigger_id: int, capture_ns: int, scene: Any) -> None:
+        assert self.camera_pair is not None
+        t0 = time.perf_counter()
+        shots = self.camera_pair.shoot(scene, self.twin.rng["imaging"], reuse=True)
+        self.render_s.add((time.perf_counter() - t0) / max(1, len(shots)))
+        trace = m.Trace(
+            trigger_id=trigger_id,
+            capture_ns=capture_ns,
+            stamps=[m.Stamp(stage="capture", host=m.HOST, t_ns=capture_ns)],
+        )
+        for shot in shots:
+            if shot.image is None:
+                self.count("frames_dropped")
+                continue
+            t1 = time.perf_counter()
+            self.frame_pubs[shot.camera].put(
+                m.CameraFrame(
+                    camera=shot.camera,
+                    image=shot.image,
+                    exposure_s=self.scenario.imaging.exposure_s,
+                    trace=trace.stamped("simulator"),
+                )
+            )
+            self.publish_s.add(time.perf_counter() - t1)
+            self.count("frames_published")
 
     def details(self) -> Any:
         twin = getattr(self, "twin", None)
