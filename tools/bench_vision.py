@@ -26,6 +26,7 @@ from __future__ import annotations
 import argparse
 import json
 import math
+import os
 import time
 from dataclasses import replace
 from pathlib import Path
@@ -68,7 +69,7 @@ DISTRACTORS = {"debris_count": 12, "bubble_count": 5}
 def _ms(samples: list[float]) -> dict[str, float]:
     a = np.asarray(samples) * 1e3
     return {"median_ms": float(np.median(a)), "p90_ms": float(np.percentile(a, 90)),
-            "n": len(a)}
+            "min_ms": float(np.min(a)), "n": len(a)}
 
 
 def _err_stats(errs: list[float], misses: int) -> dict[str, Any]:
@@ -217,11 +218,15 @@ def main(argv: list[str]) -> int:
     }
     result["goals_met"] = checks
 
+    load = os.getloadavg()[0] if hasattr(os, "getloadavg") else float("nan")
+    result["load_average_1min"] = load
     print(f"vision benchmark: {rig.camera.width} x {rig.camera.height} mono8, "
-          f"{args.threads} OpenCV thread(s), {n} frames per row")
-    print(f"{'speed':28s} {'median ms':>10s} {'p90 ms':>8s} {'n':>4s}")
+          f"{args.threads} OpenCV thread(s), {n} frames per row, load average {load:.1f} "
+          f"on {os.cpu_count()} cores (timings are medians; min = cost without contention)")
+    print(f"{'speed':28s} {'median ms':>10s} {'p90 ms':>8s} {'min ms':>8s} {'n':>4s}")
     for name, s in sp.items():
-        print(f"  {name:26s} {s['median_ms']:10.2f} {s['p90_ms']:8.2f} {s['n']:4d}")
+        print(f"  {name:26s} {s['median_ms']:10.2f} {s['p90_ms']:8.2f} {s['min_ms']:8.2f}"
+              f" {s['n']:4d}")
     print(f"  tracking speed-up vs paper: {speedup:.0f}x; acquisition: "
           f"{result['speedup_acquire_vs_paper']:.0f}x")
     print(f"{'accuracy (px)':28s} {'fast rms':>9s} {'max':>6s} {'miss':>5s}"
@@ -232,9 +237,9 @@ def main(argv: list[str]) -> int:
               f" {q['rms_px']:10.3f} {q['max_px']:7.1f} {q['misses']:5d}")
     print(f"  false detections on {fd['frames']} distractor-only frames: fast {fd['fast']}, "
           f"paper {fd['paper']}")
-    print(f"{'render (camera H, SNR 20)':28s} {'median ms':>10s} {'p90 ms':>8s}")
+    print(f"{'render (camera H, SNR 20)':40s} {'median ms':>10s} {'p90 ms':>8s} {'min ms':>8s}")
     for name, r in result["render"].items():
-        print(f"  {name:38s} {r['median_ms']:10.2f} {r['p90_ms']:8.2f}")
+        print(f"  {name:38s} {r['median_ms']:10.2f} {r['p90_ms']:8.2f} {r['min_ms']:8.2f}")
     print("goals: " + ", ".join(f"{k} {'ok' if v else 'MISSED'}" for k, v in checks.items()))
     args.json.write_text(json.dumps(result, indent=1))
     return 0
