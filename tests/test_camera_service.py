@@ -47,6 +47,25 @@ def test_files_source_reads_checks_and_ends(tmp_path):
     src.disconnect()
 
 
+def test_files_source_reads_a_video_file(tmp_path):
+    path = tmp_path / "rec.avi"
+    writer = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*"MJPG"), 15.0, (W, H),
+                             isColor=False)
+    assert writer.isOpened()
+    for k in range(3):
+        writer.write(np.full((H, W), 60 + 40 * k, np.uint8))
+    writer.release()
+    src = FilesSource("H", W, H, FilesSourceConfig(path=str(path), fps=0.0))
+    src.connect()
+    levels = [float(src.read().image.mean()) for _ in range(3)]
+    assert levels == pytest.approx([60, 100, 140], abs=2)
+    with pytest.raises(EndOfStreamError):
+        src.read()
+    src.disconnect()
+    with pytest.raises(SourceUnavailableError, match="not found"):
+        FilesSource("H", W, H, FilesSourceConfig(path=str(tmp_path / "nope"))).connect()
+
+
 def test_async_read_gives_the_newest_frame_and_counts_drops(tmp_path):
     for k in range(6):
         cv2.imwrite(str(tmp_path / f"a{k}.png"), np.full((H, W), 10 * k, np.uint8))
