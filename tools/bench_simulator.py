@@ -23,6 +23,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import signal
 import sys
 import threading
@@ -136,7 +137,8 @@ def bench_service(duration_s: float, cameras: bool, consumers: str) -> dict[str,
     from tests.harness import RigProcesses
 
     rig_cfg = load_rig()
-    out: dict[str, Any] = {"cameras": cameras, "consumers": consumers if cameras else "none"}
+    out: dict[str, Any] = {"cameras": cameras, "consumers": consumers if cameras else "none",
+                           "load_average_1min_start": os.getloadavg()[0]}
     with RigProcesses() as rig:
         k = rig.keys
         truths: list[m.SimTruth] = []
@@ -151,7 +153,8 @@ def bench_service(duration_s: float, cameras: bool, consumers: str) -> dict[str,
         sink_files: dict[str, Path] = {}
         if cameras and consumers == "camera":
             for cam in ("H", "V"):
-                rig.start("camera", instance=cam)
+                rig.start("camera", "--camera", cam, "--config", "services/camera/camera.toml",
+                          instance=cam)
         elif cameras and consumers == "sink":
             for cam in ("H", "V"):
                 path = rig.tmp / f"sink-{cam}.json"
@@ -200,6 +203,8 @@ def bench_service(duration_s: float, cameras: bool, consumers: str) -> dict[str,
             "render_ms_per_frame": d1.get("render_ms_per_frame"),
             "publish_ms_per_frame": d1.get("publish_ms_per_frame"),
             "particle_held_offset_m": (truth.position_m - FOCUS).tolist(),
+            "load_average_1min_end": os.getloadavg()[0],
+            "cpu_count": os.cpu_count(),
         })
         received: dict[str, Any] = {}
         if consumers == "camera" and cameras:
@@ -270,7 +275,9 @@ def print_table(res: dict[str, Any]) -> None:
     for name in ("service_physics_only", "service_cameras"):
         s = res[name]
         print(f"  service {name[8:]:<14} RTF {s['real_time_factor']:.3f} over "
-              f"{s['duration_s']:.1f} s, lag {s['lag_s']} s, consumers {s['consumers']}")
+              f"{s['duration_s']:.1f} s, lag {s['lag_s']} s, consumers {s['consumers']}, "
+              f"load average {s['load_average_1min_start']:.1f}→{s['load_average_1min_end']:.1f}"
+              f" on {s['cpu_count']} CPUs")
         if s["cameras"]:
             print(f"    frames published {s['frames_published']} of {s['frames_expected']} "
                   f"(lost by scenario {s['frames_dropped_scenario']}, late {s['frames_late']}); "
