@@ -22,6 +22,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+import zenoh
 
 from common import messages as m
 from common.keys import Keys, Topic
@@ -61,7 +62,8 @@ def render_run(n: int) -> list[np.ndarray]:
 def detections_by_trigger(q, n: int, what: str) -> dict[int, m.Detection]:
     out: dict[int, m.Detection] = {}
     while len(out) < n:
-        det = get_queue(q, 30.0, f"{what}: detection {len(out) + 1} of {n}")
+        got = sorted(out)
+        det = get_queue(q, 30.0, f"{what}: detection {len(out) + 1} of {n} (have {got})")
         out[det.trace.trigger_id] = det
     return out
 
@@ -87,8 +89,11 @@ def test_replayed_frames_give_the_same_detections(tmp_path: Path) -> None:
             trigger = i + 1
             cap = t0 + i * 200_000_000
             trace = m.Trace(trigger_id=trigger, capture_ns=cap).stamped("capture", t_ns=cap)
-            rig.put(frame_key, m.CameraFrame(camera="H", image=img, exposure_s=0.002,
-                                             trace=trace.stamped("simulator")))
+            payload, enc = m.encode(m.CameraFrame(camera="H", image=img, exposure_s=0.002,
+                                                  trace=trace.stamped("simulator")))
+            # BLOCK: a 5 MB frame must not be dropped by a busy transmit queue
+            rig.session.put(frame_key, payload, encoding=enc,
+                            congestion_control=zenoh.CongestionControl.BLOCK)
             det = get_queue(dets, 30.0, f"live detection of trigger {trigger}")
             assert det.trace.trigger_id == trigger
             live[trigger] = det
@@ -119,10 +124,16 @@ def test_replayed_frames_give_the_same_detections(tmp_path: Path) -> None:
         rig.start("camera", *CAMERA_FLAGS, instance="H")
         rep = rig.spawn("replay", [py, "-m", "tools.replay", str(out), "--connect",
                                    rig.endpoint, "--key", K.topic("simulator", Topic.FRAME, "*"),
-                                   "--wait-for", frame_key])
-        replayed = detections_by_trigger(dets, N_FRAMES, "replay")
-        assert rep.popen.wait(30) == 0, rep.log()
+                                   "--wait-for", frame_key, "--speed", "0.5"])
+        # half speed: twice the recorded gaps, so a camera slowed by a loaded machine still
+        # takes every frame (its source keeps only the newest one)
+        assert rep.popen.wait(60) == 0, rep.log()
         assert "replayed 10 samples" in rep.log()
+        try:
+            replayed = detections_by_trigger(dets, N_FRAMES, "replay")
+        except TimeoutError as exc:
+            counters = rig.status("camera", "H").counters
+            raise AssertionError(f"{exc}; camera counters {counters}") from exc
         cam_status = rig.status("camera", "H")
         assert cam_status.counters.get("dropped_stale", 0) == 0, cam_status.counters
 
