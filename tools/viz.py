@@ -78,6 +78,8 @@ class VizService(Service):
             raise ConfigError("give --save FILE.rrd and/or --viewer URL (no viewer is spawned)")
         if a.save is not None and not str(a.save).endswith(".rrd"):
             raise ConfigError(f"--save = {a.save!r}: a Rerun recording file ends in .rrd")
+        if a.save is not None and not Path(a.save).resolve().parent.is_dir():
+            raise ConfigError(f"--save = {a.save!r}: folder {Path(a.save).parent} does not exist")
         self.rec = rr.RecordingStream(APPLICATION_ID, recording_id=a.recording_id)
         self.bridge = RerunBridge(self.rig, self.rec, self.cfg)
         sinks: list[Any] = []
