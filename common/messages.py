@@ -630,6 +630,17 @@ class SimTruth:
     real_time_factor: float = f(Float(0.0, 1e6), 0.0)
 
 
+@message("HydrophoneReading", 1)
+class HydrophoneReading:
+    """The hydrophone stage's answer: where the needle tip is (stage coordinates, m), the
+    pressure amplitude it reads there (Pa), and whether the needle is in the tank."""
+
+    stage_m: np.ndarray = f(POSITION)
+    pressure_pa: float = f(Float(0.0, 1e8))
+    installed: bool = f(Bool())
+    t_ns: int = f(T_NS)
+
+
 @message("ControllerCommand", 1)
 class ControllerCommand:
     """An operator's command to the trapping controller (Fig. 9)."""

@@ -52,6 +52,8 @@ def examples() -> list[object]:
         m.SimTruth(t_ns=1, sim_time_s=0.5, episode=1, present=True,
                    position_m=np.array([0.02, 0.02, 0.05]), velocity_m_s=np.zeros(3),
                    diameter_m=400e-6, material="PS"),
+        m.HydrophoneReading(stage_m=np.array([0.01, 0.02, 0.03]), pressure_pa=1.2e5,
+                            installed=True, t_ns=3),
         m.ControllerCommand(action="arm", material="positive"),
         m.ControllerState(state="armed", previous="idle", reason="operator armed (positive)"),
         m.Heartbeat(service="controller", seq=4, t_ns=99),
