@@ -26,10 +26,11 @@ from common import messages as m
 from common.can import protocol as p
 from common.can.bus import BusConfig, BusLink, open_bus
 from common.can.emulator import ArrayEvent, EmulatorCore, Transmit, levels_checksum
-from common.can.faults import FaultConfig
+from common.can.faults import FaultConfig, FaultInjector
 from common.can.transfer import LinkError
 from common.can.wiretime import BusTiming
 from common.keys import Topic
+from common.rig import ConfigError
 from common.runtime import Service
 
 
@@ -50,6 +51,13 @@ class FpgaEmulator(Service):
 
     NAME = "fpga_emulator"
     CONFIG = EmulatorConfig
+
+    def __init__(self, argv: list[str] | None = None) -> None:
+        super().__init__(argv)
+        try:  # refuse a bad tiling or fault list before anything starts
+            FaultInjector(self.cfg.faults, p.Tiling.from_rig(self.rig).n_boards)
+        except ValueError as exc:
+            raise ConfigError(f"fpga_emulator: {exc}") from exc
 
     def setup(self) -> None:
         rig, c = self.rig, self.cfg

@@ -73,16 +73,19 @@ class Gateway(Service):
     CONFIG = GatewayConfig
     TICK_S = 0.05
 
+    def __init__(self, argv: list[str] | None = None) -> None:
+        super().__init__(argv)
+        try:  # refuse a tiling the protocol cannot address before anything starts
+            p.Layout(p.Tiling.from_rig(self.rig), p.MAX_BITS, self.rig.can.fd)
+        except ValueError as exc:
+            raise ConfigError(f"gateway: rig can/array: {exc}") from exc
+
     def setup(self) -> None:
         rig = self.rig
         self.tiling = p.Tiling.from_rig(rig)
         self.fmt = p.FrameFormat(fd=rig.can.fd, brs=self.cfg.brs)
         self.timing = BusTiming(rig.can.nominal_bitrate,
                                 rig.can.data_bitrate if rig.can.fd else None)
-        try:
-            p.Layout(self.tiling, p.MAX_BITS, rig.can.fd)
-        except ValueError as exc:
-            raise ConfigError(f"rig can/array: {exc}") from exc
         self.link: BusLink | None = None
         self.sender: Sender | None = None
         self.applied_pub = self.publisher("gateway", Topic.APPLIED)
