@@ -184,3 +184,10 @@ def test_watchdog_switches_the_array_off(can_rig: CanRig) -> None:
     off = can_rig.next(can_rig.array, lambda s: not s.enabled, "ArrayState after the watchdog")
     assert not off.enabled and np.array_equal(off.levels, state.levels)
     assert rig.status("gateway").counters["watchdog_trips"] >= 1
+
+
+def test_services_exit_cleanly_on_sigterm(can_rig: CanRig) -> None:
+    rig = can_rig.rig
+    for name in ("gateway", "fpga_emulator"):
+        proc = [p for p in rig.procs if p.name.startswith(name)][-1]
+        assert proc.stop() == 0, proc.log()[-2000:]
