@@ -28,7 +28,9 @@ directivity zero. The anchor therefore also takes the exact p, ∇p, ∇∇p at 
 exact at the anchor (the expansion itself runs in float32; see ``_expansion``), with an error
 that grows about linearly with |δ| (≈ 0.035 % of the
 force per µm near a focus). The anchor is renewed when |δ| > ``reanchor_m`` (50 µm: force
-within 2 % of ``gorkov_force``, tested), when the hologram changes, and when the particle has
+within 2 % of ``gorkov_force``, tested), or > 150 µm while the particle is in transit (moving
+more than 2 µm per sample: within 5 %, tested; a falling particle then costs 40 anchors/s
+rather than 120), when the hologram changes, and when the particle has
 come to (near) rest, slower than ~0.1 mm/s, more than 2 µm from it, so that a held particle
 sits at the propagator's own equilibrium (tested to 5 µm). An anchor costs ~1 ms; a step ~0.15 ms.
 """
@@ -51,6 +53,8 @@ from common.acoustics.quantise import dequantise
 from common.rig import MediumConfig
 
 REANCHOR_M = 50e-6
+REANCHOR_FAST_M = 150e-6  # ball radius for a particle in transit (force within 5 %)
+FAST_STEP_M = 2e-6  # moved more than this since the last sample: in transit (≳ 2 mm/s at 1 kHz)
 REFINE_M = 2e-6  # a particle at rest this far from the anchor gets an exact anchor
 AT_REST_M = 1e-7  # moved less than this since the last sample (≈ 0.1 mm/s at 1 kHz): at rest
 
@@ -99,6 +103,7 @@ class AppliedField:
         self.medium = medium
         self.amplitude_pa_m = geom.source_pa_m * float(amplitude_scale)
         self.reanchor_m = float(reanchor_m)
+        self.reanchor_fast_m = max(REANCHOR_FAST_M, self.reanchor_m)
         self.phases = np.zeros(geom.n_elements)
         self.enabled = False
         self.trap_id = 0
@@ -193,9 +198,11 @@ class AppliedField:
         x = np.asarray(x_m, dtype=float)
         a = self._anchor
         dist = np.inf if a is None else float(np.linalg.norm(x - a.origin_m))
-        at_rest = self._last_x is not None and np.linalg.norm(x - self._last_x) < AT_REST_M
+        moved = np.inf if self._last_x is None else float(np.linalg.norm(x - self._last_x))
+        at_rest = moved < AT_REST_M
+        radius = self.reanchor_fast_m if FAST_STEP_M < moved < np.inf else self.reanchor_m
         self._last_x = x.copy()
-        if a is None or dist > self.reanchor_m or (at_rest and dist > REFINE_M):
+        if a is None or dist > radius or (at_rest and dist > REFINE_M):
             a = self._anchor = self._make_anchor(x)
         s = self._expansion(a, x - a.origin_m) + a.correction
         hess = np.empty((3, 3), dtype=complex)
