@@ -122,11 +122,12 @@ class Observed:
 # The system
 
 
-def material_of(scenario_path: Path, rig_name: str) -> tuple[str, str, float]:
+def material_of(scenario_path: Path, rig_name: str,
+                overrides: list[str] | None = None) -> tuple[str, str, float]:
     """(contrast "positive"/"negative", particle label, diameter m) of a scenario's particle:
     the sign of the monopole contrast f1 (PS ≈ +0.46, PDMS ≈ −1.0) decides the trap."""
     rig = load_rig(overrides=[f"name={rig_name}"])
-    sc = load_scenario(scenario_path, rig)
+    sc = load_scenario(scenario_path, rig, overrides)
     particle = particle_of(sc)
     contrast = "positive" if particle.material.f1(rig.medium) > 0 else "negative"
     return contrast, particle.label, particle.diameter_m
@@ -136,9 +137,10 @@ class System:
     """The whole process set on one router, and the runner's Zenoh views of it."""
 
     def __init__(self, rig: RigProcesses, scenario: Path, controller_sets: list[str],
-                 verbose: bool = False) -> None:
+                 verbose: bool = False, scenario_sets: list[str] | None = None) -> None:
         self.rig = rig
         self.scenario = scenario
+        self.scenario_sets = list(scenario_sets or [])
         self.controller_sets = controller_sets
         self.verbose = verbose
         self.obs = Observed()
@@ -182,7 +184,10 @@ class System:
         self._launch("fpga_emulator", *bus)
         self._launch("gateway", *bus)
         self._launch("hologram")
-        self._launch("simulator", "--set", f"scenario={self.scenario}")
+        sim_flags = ["--set", f"scenario={self.scenario}"]
+        for s_ in self.scenario_sets:
+            sim_flags += ["--scenario-set", s_]
+        self._launch("simulator", *sim_flags)
         for cam in ("H", "V"):
             self._launch("camera", instance=cam)
         self._launch("locator")
@@ -481,6 +486,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="override the contrast derived from the scenario's particle")
     p.add_argument("--controller-set", action="append", default=[], metavar="FIELD=VALUE",
                    help="extra --set flag for the controller (repeatable)")
+    p.add_argument("--scenario-set", action="append", default=[], metavar="SECTION.KEY=VALUE",
+                   help="override one key of the scenario (repeatable)")
     p.add_argument("--json", required=True, help="write the records and summary here")
     p.add_argument("--verbose", action="store_true", help="print processes and transitions")
     return p
@@ -504,16 +511,22 @@ def validate(args: argparse.Namespace) -> Path:
     return path
 
 
-def run(args: argparse.Namespace, scenario: Path) -> dict[str, Any]:
-    """Start the system, run every trial, return the JSON document."""
-    rig_name = "trials"
-    material, label, diameter = material_of(scenario, rig_name)
+RIG_NAME = "trials"  # the rig id of the runner's system (its own key space)
+
+
+def run(args: argparse.Namespace, scenario: Path,
+        particle: tuple[str, str, float]) -> dict[str, Any]:
+    """Start the system, run every trial, return the JSON document. ``particle`` is
+    :func:`material_of` of the scenario."""
+    rig_name = RIG_NAME
+    material, label, diameter = particle
     material = args.material or material
     strategy = args.strategy or ""
     records: list[TrialRecord] = []
     t0 = time.monotonic()
     with RigProcesses(rig_name=rig_name) as rig:
-        system = System(rig, scenario, args.controller_set, verbose=args.verbose)
+        system = System(rig, scenario, args.controller_set, verbose=args.verbose,
+                        scenario_sets=args.scenario_set)
         try:
             system.start()
             status = rig.status("controller")
@@ -542,6 +555,7 @@ def run(args: argparse.Namespace, scenario: Path) -> dict[str, Any]:
         "timeout_s": args.timeout_s,
         "seed": args.seed,
         "controller_set": args.controller_set,
+        "scenario_set": args.scenario_set,
         "trials": [asdict(r) for r in records],
         "summary": summary,
     }
@@ -551,10 +565,11 @@ def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     try:
         scenario = validate(args)
+        particle = material_of(scenario, RIG_NAME, args.scenario_set)
     except ConfigError as exc:
         print(f"trials: {exc}", file=sys.stderr)
         return 2
-    doc = run(args, scenario)
+    doc = run(args, scenario, particle)
     records = [TrialRecord(**r) for r in doc["trials"]]
     print(f"{doc['particle']} ({doc['material']} contrast), strategy {doc['strategy']}, "
           f"scenario {Path(doc['scenario']).name}")
