@@ -164,3 +164,14 @@ def test_too_long_a_step_for_the_trap_is_detected() -> None:
     with pytest.raises(UnstableError, match=r"physics\.dt_s"):
         tw.step(500)
     assert not tw.truth().present
+
+
+def test_background_flow_carries_the_particle() -> None:
+    """With a uniform flow u and the array off, the particle's horizontal velocity becomes u
+    (drag relative to the water) while it sinks at its terminal speed."""
+    tw = twin("ps400", "flow.velocity_m_s=[0.002, -0.001, 0.0]")
+    tw.drop(np.array([0.025, 0.025, 0.05]), np.zeros(3))
+    tw.step(300)
+    v = tw.truth().velocity_m_s
+    np.testing.assert_allclose(v[:2], [0.002, -0.001], rtol=1e-6)
+    assert v[2] < -0.003
