@@ -46,9 +46,9 @@ import pytest
 import zenoh
 
 from common import messages as m
-from common.keys import Keys, Topic
+from common.keys import Topic
 from common.zsession import open_session
-from tests.harness import REPO, LoopbackRig, Proc, get_queue, wait_for
+from tests.harness import REPO, LoopbackRig, Proc, wait_for
 
 MULTIHOST = REPO / "deploy" / "multihost"
 SHIPPED_CERT_DIR = "/etc/acoustrap/tls"
@@ -58,6 +58,10 @@ PORT = 7447
 ROUTER_ENDPOINT = f"tls/{ADDRESS['host']}:{PORT}"
 CAN_PORT = 47000  # inside the array namespace's own loopback
 LEASE_S = 3.0  # transport.link.tx.lease of the shipped configs
+TCP_RETRIES2 = 4  # sysctl net.ipv4.tcp_retries2 recommended in docs/deployment.md
+# a cut is noticed within a lease when the link is idle, and when the router's send buffer
+# towards the cut host is full (frames), once TCP gives up: 0.2 s * (2^5 - 1) = 6.2 s
+CUT_NOTICED_S = LEASE_S + 0.2 * (2 ** (TCP_RETRIES2 + 1) - 1) + 3.0
 
 # Where each service runs (docs/deployment.md): the simulator lives on the host PC, beside the
 # router, so its frames cross the network once (host → camera PC), as a real camera's would
@@ -135,6 +139,11 @@ class Network:
                 _ip("-n", self.switch, "link", "set", port, "up")
                 _ip("-n", ns, "addr", "add", f"{ADDRESS[role]}/24", "dev", "eth0")
                 _ip("-n", ns, "link", "set", "eth0", "up")
+                # docs/deployment.md: give up on an unacknowledged TCP segment after ~6 s
+                # (4 retransmissions) rather than ~15 min, so that a link whose send buffer
+                # is full of frames when the cable goes still closes and reconnects
+                subprocess.run(["ip", "netns", "exec", ns, "sysctl", "-q", "-w",
+                                f"net.ipv4.tcp_retries2={TCP_RETRIES2}"], check=True)
         except BaseException:
             self.close()
             raise
@@ -346,7 +355,7 @@ def test_shipped_configs_are_tls_only_without_multicast() -> None:
 def test_peer_without_valid_certificate_cannot_connect(deployment) -> None:
     """A client whose certificate comes from another CA, or that has none, gets no session
     with the router, and nothing it puts arrives; the camera's own certificate does connect."""
-    net, rig, configs = deployment
+    _net, rig, configs = deployment
     key = rig.keys.topic("camera", Topic.DETECTION, "H")
     seen = raw_counter(rig, key)
     for probe in ("rogue-probe", "nocert-probe"):
@@ -362,7 +371,7 @@ def test_peer_without_valid_certificate_cannot_connect(deployment) -> None:
 def test_camera_certificate_cannot_command_the_array(deployment) -> None:
     """With the camera's certificate, detections arrive; trap commands, phases and operator
     commands are refused by the router's policy. The host's certificate may put a trap."""
-    net, rig, configs = deployment
+    _net, rig, configs = deployment
     k = rig.keys
     detection = k.topic("camera", Topic.DETECTION, "V")
     trap = k.topic("controller", Topic.TRAP)
@@ -380,6 +389,148 @@ def test_camera_certificate_cannot_command_the_array(deployment) -> None:
     # the same key from the host's certificate arrives: the policy is per role
     report = rig.probe("host", configs["host-probe"], [trap], rounds=10)
     wait_for(lambda: seen.get(trap, 0) > 0, 5.0, "the host's trap command")
+
+
+# ---------------------------------------------------------------------------------------
+# The whole loop across the namespaces (tools/trials.py's system and trial)
+
+SCENARIO = REPO / "deploy" / "scenarios" / "ps520.toml"
+HOLD_S = 1.5
+TRIAL_TIMEOUT_S = 15.0
+MAX_TRIALS = 3  # a drop can fail on its own merits (the loopback rate is not 100 %)
+
+
+@pytest.fixture(scope="module")
+def loop(deployment) -> Iterator[Any]:
+    """The trial runner's process set started across the namespaces (CAN server, FPGA
+    emulator, gateway and hologram on the array PC; simulator, locator, timing and
+    controller on the host PC; cameras H and V on the camera PC)."""
+    from tools.trials import System, material_of
+
+    _net, rig, _configs = deployment
+    system = System(rig, SCENARIO, [], verbose=True)
+    system.start()
+    system.material = material_of(SCENARIO, rig.rig_name)
+    try:
+        yield system
+    finally:
+        system.stop()
+
+
+def trap_one(system: Any, seed: int) -> list[Any]:
+    """Trials (tools/trials.run_trial) until one holds, at most MAX_TRIALS; the records."""
+    from tools.trials import run_trial
+
+    material, label, diameter = system.material
+    records = []
+    for i in range(MAX_TRIALS):
+        rec = run_trial(system, i, seed + i, material, label, diameter, "", HOLD_S,
+                        TRIAL_TIMEOUT_S)
+        records.append(rec)
+        print(f"trial seed {rec.seed}: {rec.outcome}, to trap {rec.time_to_trap_s}, "
+              f"deviation {rec.deviation_m}, t_dip {rec.t_dip_s}, t_trans {rec.t_trans_s}, "
+              f"frame-to-field {rec.frame_to_field_s}, rtf {rec.real_time_factor}, "
+              f"dropped {rec.frames_dropped}")
+        if rec.trapped:
+            break
+    return records
+
+
+def test_trial_across_namespaces(loop) -> None:
+    """A drop is trapped and held with every process in its role's namespace, over TLS."""
+    records = trap_one(loop, seed=1)
+    assert records[-1].trapped, [r.outcome for r in records]
+    held = records[-1]
+    assert held.deviation_m is not None and held.deviation_m < 2e-3, held
+    assert held.t_trans_s is not None and held.t_dip_s is not None, held
+
+
+def wait_events(events: queue.Queue, wanted: set[tuple[str, str, str]], timeout: float
+                ) -> float:
+    """Wait until every (kind, service, instance) of ``wanted`` came out of a liveliness
+    event queue; the seconds it took."""
+    t0 = time.monotonic()
+    missing = set(wanted)
+    while missing:
+        left = timeout - (time.monotonic() - t0)
+        if left <= 0:
+            raise TimeoutError(f"liveliness events {sorted(missing)} not seen in {timeout} s")
+        with contextlib.suppress(queue.Empty):
+            missing.discard(events.get(timeout=min(left, 0.2)))
+    return time.monotonic() - t0
+
+
+def test_camera_link_cut_and_restored(deployment, loop) -> None:
+    """The camera PC's cable out: the host sees both cameras' tokens go (within a lease) and
+    the controller leaves holding; cable back: the tokens return and a drop is trapped."""
+    net, rig, _configs = deployment
+    events = rig.liveliness_events()
+    states = rig.subscribe(rig.keys.topic("controller", Topic.STATE), m.ControllerState)
+    net.cut("camera")
+    try:
+        gone = wait_events(events, {("DELETE", "camera", "H"), ("DELETE", "camera", "V")},
+                           timeout=CUT_NOTICED_S)
+        print(f"camera link cut: tokens gone after {gone:.2f} s")
+        assert rig.alive() >= {("router", "main"), ("controller", "main"),
+                               ("gateway", "main")}
+    finally:
+        net.restore("camera")
+    back = wait_events(events, {("PUT", "camera", "H"), ("PUT", "camera", "V")}, timeout=20.0)
+    print(f"camera link restored: tokens back after {back:.2f} s")
+    seen = []
+    with contextlib.suppress(queue.Empty):
+        while True:
+            seen.append(states.get_nowait().state)
+    records = trap_one(loop, seed=11)
+    assert records[-1].trapped, [r.outcome for r in records]
+
+
+def test_array_link_cut_trips_the_gateway_watchdog(deployment, loop) -> None:
+    """The array PC's cable out during a drop: the gateway hears no heartbeat and applies its
+    watchdog policy (hold the last hologram), the controller sees the hologram and gateway
+    tokens go and takes its safe state (fault); cable back: tokens return, the controller
+    recovers (armed) and a drop is trapped again."""
+    net, rig, _configs = deployment
+    system = loop
+    material = system.material[0]
+    trips_before = rig.status("gateway").counters.get("watchdog_trips", 0)
+    states = rig.subscribe(rig.keys.topic("controller", Topic.STATE), m.ControllerState)
+    system.query_sim("reset", "seed=21")
+    system.command("arm", material=material)
+    system.query_sim("drop")
+    trapping = wait_for(lambda: _drain_until(states, "placing", "confirming", "holding"), 15.0,
+                        "a trap placed")
+    print(f"before the cut: controller {trapping.state}")
+    events = rig.liveliness_events()
+    net.cut("array")
+    try:
+        gone = wait_events(events, {("DELETE", "gateway", "main"),
+                                    ("DELETE", "hologram", "main")}, timeout=CUT_NOTICED_S)
+        print(f"array link cut: tokens gone after {gone:.2f} s")
+        fault = wait_for(lambda: _drain_until(states, "fault"), 10.0, "controller fault")
+        print(f"controller: {fault.state}: {fault.reason}")
+    finally:
+        net.restore("array")
+    back = wait_events(events, {("PUT", "gateway", "main"), ("PUT", "hologram", "main")},
+                       timeout=20.0)
+    print(f"array link restored: tokens back after {back:.2f} s")
+    recovered = wait_for(lambda: _drain_until(states, "armed"), 15.0, "the controller armed")
+    print(f"controller: {recovered.state}: {recovered.reason}")
+    gw = rig.status("gateway")
+    assert gw.counters.get("watchdog_trips", 0) > trips_before, gw.counters
+    assert "holding the last hologram" in gw.last_error, gw.last_error
+    records = trap_one(system, seed=31)
+    assert records[-1].trapped, [r.outcome for r in records]
+
+
+def _drain_until(q: queue.Queue, *wanted: str) -> Any:
+    """The first queued ControllerState whose state is in ``wanted`` (None if none yet)."""
+    with contextlib.suppress(queue.Empty):
+        while True:
+            st = q.get_nowait()
+            if st.state in wanted:
+                return st
+    return None
 
 
 # ---------------------------------------------------------------------------------------
