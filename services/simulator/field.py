@@ -26,13 +26,17 @@ directivity zero. The anchor therefore also takes the exact p, ∇p, ∇∇p at 
     X(r0 + δ) ≈ X_exact(r0) + [X_exp(δ) − X_exp(0)]     for X = p, ∇p, ∇∇p,
 
 exact at the anchor (the expansion itself runs in float32; see ``_expansion``), with an error
-that grows about linearly with |δ| (≈ 0.035 % of the
-force per µm near a focus). The anchor is renewed when |δ| > ``reanchor_m`` (50 µm: force
-within 2 % of ``gorkov_force``, tested), or > 150 µm while the particle is in transit (moving
-more than 2 µm per sample: within 5 %, tested; a falling particle then costs 40 anchors/s
-rather than 120), when the hologram changes, and when the particle has
-come to (near) rest, slower than ~0.1 mm/s, more than 2 µm from it, so that a held particle
-sits at the propagator's own equilibrium (tested to 5 µm). An anchor costs ~1 ms; a step ~0.15 ms.
+that grows about linearly with |δ| (≈ 0.035 % of the force per µm near a focus). The anchor
+is renewed:
+
+- when |δ| > ``reanchor_m`` (50 µm: force within 2 % of ``gorkov_force``, tested), or
+  > 150 µm while the particle is in transit (moving more than 2 µm per sample: within 5 %,
+  tested; a falling particle then costs ~40 anchors/s rather than ~120);
+- when the hologram changes;
+- when the particle has come to (near) rest, slower than ~0.1 mm/s, more than 2 µm from it,
+  so that a held particle sits at the propagator's own equilibrium (tested to 5 µm).
+
+An anchor costs ~1 ms; a step ~0.1 ms (on an idle core).
 """
 
 from __future__ import annotations
