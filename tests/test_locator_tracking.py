@@ -292,3 +292,19 @@ def test_a_particle_resting_off_the_trap_is_not_pulled_onto_it() -> None:
     assert out.state.held
     assert np.linalg.norm(out.prediction.position_m - rest) < 30e-6
     np.testing.assert_allclose(loc.kalman.hold_offset_m, rest - trap, atol=30e-6)
+
+
+def test_a_restarted_trigger_count_starts_the_pairer_over() -> None:
+    """Trigger ids that go back while capture times go forward: the simulator restarted."""
+    loc = Locator(RIG, LocatorConfig())
+    for k in range(50, 55):
+        feed(loc, k, truth((k - 50) * DT))
+    t_ns = T0 + round(10.0 * 1e9)
+    uv = MODEL.project(truth(0.0))
+    outs = loc.on_detection(det("H", 1, uv[:2], t_ns), t_ns)
+    outs += loc.on_detection(det("V", 1, uv[2:], t_ns), t_ns)
+    assert outs[-1].state is not None and loc.counters["trigger_restarts"] == 1
+    assert loc.counters["late"] == 0
+    # A genuinely late detection (older id, older capture) is still refused.
+    old = det("H", 0, uv[:2], T0)
+    assert loc.on_detection(old, t_ns) == [] and loc.counters["late"] == 1

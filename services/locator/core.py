@@ -191,10 +191,14 @@ class Locator:
     def on_detection(self, det: m.Detection, now_ns: int) -> list[Output]:
         """Add one Detection; returns the outputs of every group it released."""
         self._count("detections")
-        late_before = self.pairer.late
+        late_before, restarts_before = self.pairer.late, self.pairer.restarts
         groups = self.pairer.add(det, now_ns)
         if self.pairer.late != late_before:
             self._count("late")
+        if self.pairer.restarts != restarts_before:
+            self._count("trigger_restarts")
+            self.kalman.reset()
+            self.eq4.history.clear()
         return [self.process(g) for g in groups]
 
     def expire(self, now_ns: int) -> list[Output]:

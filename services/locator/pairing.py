@@ -4,7 +4,9 @@ A group is complete once both cameras have reported on its trigger (a detection 
 explicit miss, ``found=False``). A group that waits longer than ``timeout_s`` (a dropped
 frame, a camera that is down) is released with what it has, so one camera alone still
 reaches the tracker. Groups are released in trigger order; a detection for a trigger older
-than the last one released is late, and is refused (the tracker cannot go back in time).
+than the last one released is late, and is refused (the tracker cannot go back in time),
+unless it was captured after that one: then the trigger source restarted its count (a
+simulator restart) and the pairer starts over.
 """
 
 from __future__ import annotations
@@ -37,15 +39,24 @@ class Pairer:
         self.cameras = cameras
         self.pending: dict[int, Group] = {}
         self.last_released = -1
+        self.last_capture_ns = -1
         self.late = 0
         self.duplicates = 0
+        self.restarts = 0
 
     def add(self, detection: Any, now_ns: int) -> list[Group]:
         """Add one Detection; return the groups it completes (and older ones it overtakes)."""
         tid = int(detection.trace.trigger_id)
+        capture = int(detection.trace.capture_ns)
         if tid <= self.last_released:
-            self.late += 1
-            return []
+            if capture > self.last_capture_ns:
+                # An older id captured later: the trigger source restarted its count.
+                self.restarts += 1
+                self.pending.clear()
+                self.last_released = -1
+            else:
+                self.late += 1
+                return []
         group = self.pending.get(tid)
         if group is None:
             group = Group(tid, int(detection.trace.capture_ns), now_ns)
@@ -69,4 +80,6 @@ class Pairer:
         ready = sorted(t for t in self.pending if t <= tid)
         out = [self.pending.pop(t) for t in ready]
         self.last_released = max(self.last_released, tid)
+        for g in out:
+            self.last_capture_ns = max(self.last_capture_ns, g.capture_ns)
         return out

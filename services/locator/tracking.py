@@ -241,8 +241,10 @@ class KalmanTracker:
         """Fuse the image coordinates ``uv_px[rows]`` (px) captured at ``t_ns``."""
         uv = np.asarray(uv_px, dtype=np.float64)
         cfg = self.config
-        if self.estimate is not None and (t_ns - self.estimate.t_ns) * 1e-9 > cfg.max_gap_s:
-            self.estimate = None
+        if self.estimate is not None:
+            gap = (t_ns - self.estimate.t_ns) * 1e-9
+            if gap > cfg.max_gap_s or gap < 0.0:  # a long gap, or time went backwards
+                self.estimate = None
         found = self.innovation(t_ns, model, uv, rows)
         if found is None:
             self.estimate = self._start(t_ns, model, uv, rows)
