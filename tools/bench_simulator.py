@@ -127,6 +127,15 @@ def bench_render(n_frames: int) -> dict[str, Any]:
             "frames": 2 * n_frames, "shape": [rig.camera.height, rig.camera.width]}
 
 
+def cpu_seconds(pid: int) -> float | None:
+    """User + system CPU time (s) of process ``pid`` from /proc (None where there is none)."""
+    try:
+        fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+    except OSError:
+        return None
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+
+
 def _camera_service_exists() -> bool:
     return (REPO / "services" / "camera" / "__main__.py").is_file()
 
@@ -178,10 +187,12 @@ def bench_service(duration_s: float, cameras: bool, consumers: str) -> dict[str,
             trap_id=1, levels=levels, bits=8, enabled=True, commit_ns=time.time_ns()))
         sim.drop(FOCUS + np.array([0.0, 0.0, 0.004]), np.zeros(3))
         st0 = rig.status("simulator")
+        cpu0 = cpu_seconds(proc.pid)
         t0 = time.monotonic()
         time.sleep(duration_s)
         st1 = rig.status("simulator")
         wall = time.monotonic() - t0
+        cpu1 = cpu_seconds(proc.pid)
         truth = sim.truth()
         sub.undeclare()
         d0, d1 = st0.details or {}, st1.details or {}
@@ -204,6 +215,8 @@ def bench_service(duration_s: float, cameras: bool, consumers: str) -> dict[str,
             "publish_ms_per_frame": d1.get("publish_ms_per_frame"),
             "particle_held_offset_m": (truth.position_m - FOCUS).tolist(),
             "load_average_1min_end": os.getloadavg()[0],
+            # CPU-seconds the simulator used per wall second: < 1 means one free core suffices
+            "simulator_cpu_per_s": None if cpu0 is None or cpu1 is None else (cpu1 - cpu0) / wall,
             "cpu_count": os.cpu_count(),
         })
         received: dict[str, Any] = {}
@@ -277,7 +290,7 @@ def print_table(res: dict[str, Any]) -> None:
         print(f"  service {name[8:]:<14} RTF {s['real_time_factor']:.3f} over "
               f"{s['duration_s']:.1f} s, lag {s['lag_s']} s, consumers {s['consumers']}, "
               f"load average {s['load_average_1min_start']:.1f}→{s['load_average_1min_end']:.1f}"
-              f" on {s['cpu_count']} CPUs")
+              f" on {s['cpu_count']} CPUs; simulator used {s['simulator_cpu_per_s']:.2f} CPU-s/s")
         if s["cameras"]:
             print(f"    frames published {s['frames_published']} of {s['frames_expected']} "
                   f"(lost by scenario {s['frames_dropped_scenario']}, late {s['frames_late']}); "
