@@ -25,8 +25,12 @@ class Group:
     detections: dict[str, Any] = field(default_factory=dict)
 
     def found(self) -> dict[str, Any]:
-        """Only the detections that saw the particle."""
-        return {cam: d for cam, d in self.detections.items() if d.found}
+        """Only the detections that saw the particle (and say where)."""
+        return {
+            cam: d
+            for cam, d in self.detections.items()
+            if d.found and d.u is not None and d.v is not None
+        }
 
 
 class Pairer:
