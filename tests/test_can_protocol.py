@@ -87,15 +87,15 @@ def test_every_frame_kind_round_trips() -> None:
     tiling = p.Tiling(50, 50, 2, 2)
     for fmt in (p.FrameFormat(fd=False), p.FrameFormat(fd=True)):
         assert p.decode_frame(p.begin_frame(fmt, 7, 5, tiling)) == p.Begin(7, 5, fmt.fd, 2, 2)
-        assert p.decode_frame(p.check_frame(fmt, 9)) == p.Check(9)
-        assert p.decode_frame(p.commit_frame(fmt, 9, True)) == p.Commit(9, True)
-        assert p.decode_frame(p.output_frame(fmt, False)) == p.Output(False)
-        ack = p.Ack(3, p.AckKind.BUFFER, p.FLAG_COMPLETE, 9, 0xDEADBEEF, 0)
+        assert p.decode_frame(p.check_frame(fmt, 9, 4)) == p.Check(9, 4)
+        assert p.decode_frame(p.commit_frame(fmt, 9, True, 5)) == p.Commit(9, True, 5)
+        assert p.decode_frame(p.output_frame(fmt, False, 6)) == p.Output(False, 6)
+        ack = p.Ack(3, p.AckKind.BUFFER, p.FLAG_COMPLETE, 9, 7, 0xDEADBEEF)
         assert p.decode_frame(p.ack_frame(fmt, ack)) == ack
 
 
 def test_crc8_refuses_any_single_damaged_byte() -> None:
-    frame = p.commit_frame(p.FrameFormat(), 42, True)
+    frame = p.commit_frame(p.FrameFormat(), 42, True, 3)
     for i in range(len(frame.data)):
         for x in range(1, 256):
             data = bytearray(frame.data)
@@ -129,13 +129,14 @@ def test_dbc_matches_the_protocol(db: cantools.database.can.Database) -> None:
     begin = p.begin_frame(fmt, 17, 6, tiling)
     assert db.decode_message(begin.arbitration_id, begin.data) == {
         "Seq": 17, "Bits": 6, "FdChunks": 0, "BoardsX": 2, "BoardsY": 2, "Crc8": begin.data[-1]}
-    commit = p.commit_frame(fmt, 3, True)
-    assert db.decode_message(commit.arbitration_id, commit.data)["Enable"] == 1
+    commit = p.commit_frame(fmt, 3, True, 77)
+    got = db.decode_message(commit.arbitration_id, commit.data)
+    assert (got["Seq"], got["Enable"], got["Tag"]) == (3, 1, 77)
     ack = p.ack_frame(fmt, p.Ack(5, p.AckKind.COMMITTED, p.FLAG_COMPLETE | p.FLAG_ENABLED,
-                                  3, 0x12345678, 2))
+                                  3, 77, 0x12345678))
     got = db.decode_message(ack.arbitration_id, ack.data, decode_choices=False)
-    assert (got["Kind"], got["Flags"], got["Seq"], got["Crc32"], got["Missing"]) == (
-        2, 3, 3, 0x12345678, 2)
+    assert (got["Kind"], got["Flags"], got["Seq"], got["Tag"], got["Crc32"]) == (
+        2, 3, 3, 77, 0x12345678)
     assert db.get_message_by_frame_id(p.CHUNK_FD_BASE + 9).is_fd
     assert not db.get_message_by_frame_id(p.CHUNK_CLASSIC_BASE + 9).is_fd
     # cantools encodes a BEGIN byte-identical to the protocol's (CRC-8 given as a signal)

@@ -2,7 +2,7 @@
 
 A board holds a front buffer (what its outputs drive) and a back buffer (what is being
 received). BEGIN resets the back buffer; chunks of the board's own index range fill it; CHECK
-makes the board report the back buffer's CRC-32 and how many chunks are missing; COMMIT swaps
+makes the board report the back buffer's CRC-32 and whether it is complete; COMMIT swaps
 the buffers, but only if the back buffer is complete and belongs to the committed sequence
 number, so a partial hologram can never reach the outputs. The FPGA emulator runs one
 :class:`Board` per tile; real boards implement the same state machine in their logic.
@@ -40,10 +40,10 @@ class Board:
         self.ignored = 0  # frames that did not apply in the current state (counted, no reply)
 
     # -- helpers --------------------------------------------------------------------------
-    def _ack(self, kind: p.AckKind, flags: int, seq: int, data: bytes, missing: int = 0) -> p.Ack:
+    def _ack(self, kind: p.AckKind, flags: int, seq: int, tag: int, data: bytes) -> p.Ack:
         if self.enabled:
             flags |= p.FLAG_ENABLED
-        return p.Ack(self.index, kind, flags, seq, p.crc32(data), missing)
+        return p.Ack(self.index, kind, flags, seq, tag, p.crc32(data))
 
     @property
     def missing(self) -> int:
@@ -71,15 +71,15 @@ class Board:
             return self._on_begin(rec)
         if isinstance(rec, p.Check):
             if not self._receiving:
-                return self._ack(p.AckKind.BUFFER, 0, self._back_seq, b"")
+                return self._ack(p.AckKind.BUFFER, 0, self._back_seq, rec.tag, b"")
             body = bytes(self._back[: self._nbytes])
             flags = p.FLAG_COMPLETE if self.missing == 0 else 0
-            return self._ack(p.AckKind.BUFFER, flags, self._back_seq, body, self.missing)
+            return self._ack(p.AckKind.BUFFER, flags, self._back_seq, rec.tag, body)
         if isinstance(rec, p.Commit):
             return self._on_commit(rec)
         if isinstance(rec, p.Output):
             self.enabled = rec.enable
-            return self._ack(p.AckKind.OUTPUT, 0, self.front_seq, self.front)
+            return self._ack(p.AckKind.OUTPUT, 0, self.front_seq, rec.tag, self.front)
         self.ignored += 1  # ACKs of other boards
         return None
 
@@ -90,7 +90,7 @@ class Board:
             or not p.MIN_BITS <= rec.bits <= p.MAX_BITS
         ):
             self._receiving = False
-            return self._ack(p.AckKind.REFUSED, p.FLAG_ERROR, rec.seq, b"")
+            return self._ack(p.AckKind.REFUSED, p.FLAG_ERROR, rec.seq, 0, b"")
         layout = p.Layout(self.tiling, rec.bits, rec.fd)
         self._receiving = True
         self._back_seq, self._back_bits, self._back_fd = rec.seq, rec.bits, rec.fd
@@ -117,11 +117,11 @@ class Board:
             self.committed_once = True
             self.enabled = rec.enable
             self._receiving = False
-            return self._ack(p.AckKind.COMMITTED, p.FLAG_COMPLETE, self.front_seq, self.front)
+            return self._ack(p.AckKind.COMMITTED, p.FLAG_COMPLETE, self.front_seq, rec.tag,
+                             self.front)
         if self.committed_once and rec.seq == self.front_seq and not self._receiving:
             # a repeated COMMIT (the gateway missed an ACK): already done, say so again
             self.enabled = rec.enable
-            return self._ack(p.AckKind.COMMITTED, p.FLAG_COMPLETE, self.front_seq, self.front)
-        return self._ack(
-            p.AckKind.COMMITTED, p.FLAG_ERROR, self.front_seq, self.front, self.missing
-        )
+            return self._ack(p.AckKind.COMMITTED, p.FLAG_COMPLETE, self.front_seq, rec.tag,
+                             self.front)
+        return self._ack(p.AckKind.COMMITTED, p.FLAG_ERROR, self.front_seq, rec.tag, self.front)

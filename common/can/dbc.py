@@ -51,7 +51,8 @@ def generate() -> str:
     fd_ids: list[int] = []
 
     out.append(f"BO_ {p.ID_OUTPUT} Output: {p.OUTPUT_LEN} Gateway\n")
-    out.append(_sig("Enable", 0, 8, "Boards", 1) + _crc8_sig(p.OUTPUT_LEN, "Boards") + "\n")
+    out.append(_sig("Enable", 0, 8, "Boards", 1) + _sig("Tag", 8, 8, "Boards")
+               + _crc8_sig(p.OUTPUT_LEN, "Boards") + "\n")
     comments.append(f'CM_ BO_ {p.ID_OUTPUT} "Switch every board\'s outputs on/off; buffers '
                     'unchanged. Boards answer with Ack kind OUTPUT.";')
 
@@ -69,7 +70,8 @@ def generate() -> str:
                     'Bits per element; a board configured for another tiling answers REFUSED.";')
 
     out.append(f"BO_ {p.ID_CHECK} Check: {p.CHECK_LEN} Gateway\n")
-    out.append(_sig("Seq", 0, 8, "Boards") + _crc8_sig(p.CHECK_LEN, "Boards") + "\n")
+    out.append(_sig("Seq", 0, 8, "Boards") + _sig("Tag", 8, 8, "Boards")
+               + _crc8_sig(p.CHECK_LEN, "Boards") + "\n")
     comments.append(f'CM_ BO_ {p.ID_CHECK} "Every board reports its back buffer (Ack kind '
                     'BUFFER with its CRC-32).";')
 
@@ -77,6 +79,7 @@ def generate() -> str:
     out.append(
         _sig("Seq", 0, 8, "Boards")
         + _sig("Enable", 8, 8, "Boards", 1)
+        + _sig("Tag", 16, 8, "Boards")
         + _crc8_sig(p.COMMIT_LEN, "Boards")
         + "\n"
     )
@@ -90,13 +93,14 @@ def generate() -> str:
             _sig("Flags", 0, 4, "Gateway")
             + _sig("Kind", 4, 4, "Gateway")
             + _sig("Seq", 8, 8, "Gateway")
-            + _sig("Crc32", 16, 32, "Gateway")
-            + _sig("Missing", 48, 8, "Gateway")
+            + _sig("Tag", 16, 8, "Gateway")
+            + _sig("Crc32", 24, 32, "Gateway")
             + _crc8_sig(p.ACK_LEN, "Gateway")
             + "\n"
         )
     comments.append(f'CM_ BO_ {p.ACK_BASE} "Ack_NN is board NN\'s answer; Flags bit0 complete, '
-                    'bit1 outputs on, bit2 refused; Crc32 of the back (BUFFER) or front buffer.";')
+                    'bit1 outputs on, bit2 refused; Tag echoes the request answered; '
+                    'Crc32 of the back (BUFFER) or front buffer.";')
 
     for i in range(p.CHUNK_CLASSIC_COUNT):
         fid = p.CHUNK_CLASSIC_BASE + i

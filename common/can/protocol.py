@@ -10,7 +10,9 @@ identifier is the chunk's index (``CHUNK_CLASSIC_BASE + i`` with 8 data bytes, o
 ``CHUNK_FD_BASE + i`` with 64 in CAN FD). A board takes the chunks of its own index range into
 its back buffer. One hologram is: BEGIN (broadcast) → chunks → CHECK (broadcast) → one ACK per
 board with the CRC-32 of its back buffer → COMMIT (broadcast, every board swaps front and back
-buffer on the same frame) → one ACK per board with the CRC-32 of its front buffer.
+buffer on the same frame) → one ACK per board with the CRC-32 of its front buffer. CHECK,
+COMMIT and OUTPUT carry a request tag that the ACKs echo, so a late answer to an earlier
+request is never taken for the answer to the current one.
 
 Control frames and ACKs end with a CRC-8 of their other bytes so that a damaged control frame
 is ignored rather than obeyed; chunks are protected end to end by the CRC-32 in the ACK.
@@ -46,7 +48,7 @@ CLASSIC_CHUNK_BYTES = 8
 FD_CHUNK_BYTES = 64
 MIN_BITS, MAX_BITS = 4, 8  # phase depth the boards accept; 8 is the default
 
-BEGIN_LEN, CHECK_LEN, COMMIT_LEN, OUTPUT_LEN, ACK_LEN = 6, 2, 3, 2, 8
+BEGIN_LEN, CHECK_LEN, COMMIT_LEN, OUTPUT_LEN, ACK_LEN = 6, 3, 4, 3, 8
 
 
 class AckKind(IntEnum):
@@ -301,17 +303,20 @@ class Begin:
 @dataclass(frozen=True)
 class Check:
     seq: int
+    tag: int  # request tag, echoed by every board's ACK: tells a fresh answer from a stale one
 
 
 @dataclass(frozen=True)
 class Commit:
     seq: int
     enable: bool
+    tag: int
 
 
 @dataclass(frozen=True)
 class Output:
     enable: bool
+    tag: int
 
 
 @dataclass(frozen=True)
@@ -327,8 +332,8 @@ class Ack:
     kind: AckKind
     flags: int
     seq: int
+    tag: int  # the tag of the request answered (0 for REFUSED, which answers a BEGIN)
     crc: int
-    missing: int
 
     @property
     def complete(self) -> bool:
@@ -375,26 +380,31 @@ def begin_frame(fmt: FrameFormat, seq: int, bits: int, tiling: Tiling) -> Frame:
     return fmt.frame(ID_BEGIN, _sealed(body))
 
 
-def check_frame(fmt: FrameFormat, seq: int) -> Frame:
-    """CHECK: seq, CRC-8."""
-    return fmt.frame(ID_CHECK, _sealed(bytes([_seq(seq)])))
+def _tag(tag: int) -> int:
+    if not 0 <= tag <= 255:
+        raise ValueError(f"tag = {tag!r}: must lie in 0..255")
+    return tag
 
 
-def commit_frame(fmt: FrameFormat, seq: int, enable: bool) -> Frame:
-    """COMMIT: seq, enable (0/1), CRC-8."""
-    return fmt.frame(ID_COMMIT, _sealed(bytes([_seq(seq), 1 if enable else 0])))
+def check_frame(fmt: FrameFormat, seq: int, tag: int) -> Frame:
+    """CHECK: seq, tag, CRC-8."""
+    return fmt.frame(ID_CHECK, _sealed(bytes([_seq(seq), _tag(tag)])))
 
 
-def output_frame(fmt: FrameFormat, enable: bool) -> Frame:
-    """OUTPUT: enable (0/1), CRC-8."""
-    return fmt.frame(ID_OUTPUT, _sealed(bytes([1 if enable else 0])))
+def commit_frame(fmt: FrameFormat, seq: int, enable: bool, tag: int) -> Frame:
+    """COMMIT: seq, enable (0/1), tag, CRC-8."""
+    return fmt.frame(ID_COMMIT, _sealed(bytes([_seq(seq), 1 if enable else 0, _tag(tag)])))
+
+
+def output_frame(fmt: FrameFormat, enable: bool, tag: int) -> Frame:
+    """OUTPUT: enable (0/1), tag, CRC-8."""
+    return fmt.frame(ID_OUTPUT, _sealed(bytes([1 if enable else 0, _tag(tag)])))
 
 
 def ack_frame(fmt: FrameFormat, ack: Ack) -> Frame:
-    """ACK of board b (id ACK_BASE + b): kind<<4 | flags, seq, CRC-32 (LE), missing chunks
-    (saturating at 255), CRC-8."""
-    body = bytes([(int(ack.kind) << 4) | (ack.flags & 0xF), _seq(ack.seq)])
-    body += ack.crc.to_bytes(4, "little") + bytes([min(ack.missing, 255)])
+    """ACK of board b (id ACK_BASE + b): kind<<4 | flags, seq, tag, CRC-32 (LE), CRC-8."""
+    body = bytes([(int(ack.kind) << 4) | (ack.flags & 0xF), _seq(ack.seq), _tag(ack.tag)])
+    body += ack.crc.to_bytes(4, "little")
     return fmt.frame(ACK_BASE + ack.board, _sealed(body))
 
 
@@ -433,30 +443,31 @@ def decode_frame(frame: Frame) -> Record:
             kind = AckKind(b[0] >> 4)
         except ValueError:
             raise ProtocolError(f"ACK frame {fid:#05x}: kind = {b[0] >> 4}: unknown") from None
-        return Ack(fid - ACK_BASE, kind, b[0] & 0xF, b[1], int.from_bytes(b[2:6], "little"), b[6])
+        return Ack(fid - ACK_BASE, kind, b[0] & 0xF, b[1], b[2], int.from_bytes(b[3:7], "little"))
     if fid == ID_BEGIN:
         b = _unseal(frame, "BEGIN", BEGIN_LEN)
         if b[2] & ~1:
             raise ProtocolError(f"BEGIN frame: flags = {b[2]:#x}: unknown bits")
         return Begin(b[0], b[1], bool(b[2] & 1), b[3], b[4])
     if fid == ID_CHECK:
-        return Check(_unseal(frame, "CHECK", CHECK_LEN)[0])
+        b = _unseal(frame, "CHECK", CHECK_LEN)
+        return Check(b[0], b[1])
     if fid == ID_COMMIT:
         b = _unseal(frame, "COMMIT", COMMIT_LEN)
         if b[1] > 1:
             raise ProtocolError(f"COMMIT frame: enable = {b[1]}: must be 0 or 1")
-        return Commit(b[0], bool(b[1]))
+        return Commit(b[0], bool(b[1]), b[2])
     if fid == ID_OUTPUT:
         b = _unseal(frame, "OUTPUT", OUTPUT_LEN)
         if b[0] > 1:
             raise ProtocolError(f"OUTPUT frame: enable = {b[0]}: must be 0 or 1")
-        return Output(bool(b[0]))
+        return Output(bool(b[0]), b[1])
     raise ProtocolError(f"frame {fid:#05x}: identifier not used by the protocol")
 
 
 class HologramFrames:
-    """The frames of one hologram: BEGIN, each board's chunks (with the CRC-32 its ACK must
-    report) and CHECK. Board frames are packed when first asked for, so the first board's
+    """The frames of one hologram: BEGIN and each board's chunks (with the CRC-32 its ACK must
+    report). Board frames are packed when first asked for, so the first board's
     chunks can be on the wire while the others are still being packed.
 
     ``levels`` is the whole array (ny, nx)."""
@@ -467,7 +478,6 @@ class HologramFrames:
             raise ValueError(f"levels shape = {levels.shape}: expected ({tiling.ny}, {tiling.nx})")
         self.layout, self.fmt, self.seq, self.levels = layout, fmt, seq, levels
         self.begin = begin_frame(fmt, seq, layout.bits, tiling)
-        self.check = check_frame(fmt, seq)
         self._chunks: dict[int, list[Frame]] = {}
         self._crcs: dict[int, int] = {}
 

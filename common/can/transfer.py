@@ -1,7 +1,8 @@
 """What the gateway does to get one hologram committed on every board (docs/can-protocol.md).
 
 :class:`Sender` drives a :class:`Link` (a python-can bus in the gateway, a simulated wire in
-tests): BEGIN, every board's chunks, CHECK; it waits for one ACK per board and compares each
+tests): BEGIN, every board's chunks, CHECK; it waits for one ACK per board (answering that very
+CHECK: requests carry a tag the ACKs echo) and compares each
 board's CRC-32 with the one it computed; a board that misses chunks or holds different bytes
 gets its chunks again, a board that missed BEGIN gets the whole hologram again, up to
 ``max_retries`` rounds. Only when every board reports exactly the expected back buffer does it
@@ -116,6 +117,7 @@ class Sender:
         self.timing = timing
         self.config = config or SenderConfig()
         self.seq = 0
+        self._tag = 0
         self.frames_sent = 0
         self.bad_frames = 0  # received frames that failed their CRC-8 or did not parse
         self.stray_frames = 0  # well-formed frames that answered nothing we asked
@@ -150,10 +152,17 @@ class Sender:
         base = max(self.link.now_ns(), self._free_hi_ns)
         return base + n * self._ack_hi_ns + int(1e9 * self.config.ack_margin_s)
 
+    def _next_tag(self) -> int:
+        self._tag = (self._tag + 1) % 256
+        return self._tag
+
     def _await(
-        self, kinds: tuple[p.AckKind, ...], boards: set[int]
+        self, kinds: tuple[p.AckKind, ...], boards: set[int], tag: int
     ) -> dict[int, tuple[p.Ack, int]]:
-        """Collect one ACK of ``kinds`` per board in ``boards`` until the deadline."""
+        """Collect one ACK of ``kinds`` answering request ``tag`` per board in ``boards`` until
+        the deadline (REFUSED answers a BEGIN and is taken whatever its tag). Late answers to
+        earlier requests are counted as stray and ignored: a board's state may have changed
+        since it gave them."""
         deadline = self._deadline()
         got: dict[int, tuple[p.Ack, int]] = {}
         while len(got) < len(boards):
@@ -168,7 +177,12 @@ class Sender:
             except p.ProtocolError:
                 self.bad_frames += 1
                 continue
-            if not isinstance(rec, p.Ack) or rec.kind not in kinds or rec.board not in boards:
+            if (
+                not isinstance(rec, p.Ack)
+                or rec.kind not in kinds
+                or rec.board not in boards
+                or (rec.tag != tag and rec.kind != p.AckKind.REFUSED)
+            ):
                 self.stray_frames += 1
                 continue
             got[rec.board] = (rec, self.link.now_ns())
@@ -222,8 +236,9 @@ class Sender:
                         raise _SupersededError
                     self._send(frame)
             first = False
-            self._send(holo.check)
-            acks = self._await((p.AckKind.BUFFER, p.AckKind.REFUSED), todo)
+            tag = self._next_tag()
+            self._send(p.check_frame(self.fmt, res.seq, tag))
+            acks = self._await((p.AckKind.BUFFER, p.AckKind.REFUSED), todo, tag)
             problems: dict[int, str] = {}
             need_begin = False
             for b in sorted(todo):
@@ -240,7 +255,7 @@ class Sender:
                     problems[b] = f"holds seq {ack.seq} (missed BEGIN)"
                     need_begin = True
                 elif not ack.complete:
-                    problems[b] = f"{ack.missing} chunks missing"
+                    problems[b] = "back buffer incomplete"
                 elif ack.crc != holo.crc(b):
                     problems[b] = f"CRC-32 {ack.crc:#010x} ≠ {holo.crc(b):#010x}"
                 else:
@@ -261,8 +276,9 @@ class Sender:
     def _commit(self, res: TransferResult, seq: int, enable: bool, holo: p.HologramFrames) -> None:
         todo = set(range(self.tiling.n_boards))
         while True:
-            self._send(p.commit_frame(self.fmt, seq, enable))
-            acks = self._await((p.AckKind.COMMITTED,), todo)
+            tag = self._next_tag()
+            self._send(p.commit_frame(self.fmt, seq, enable, tag))
+            acks = self._await((p.AckKind.COMMITTED,), todo, tag)
             problems: dict[int, str] = {}
             for b in sorted(todo):
                 if b not in acks:
@@ -297,8 +313,9 @@ class Sender:
         todo = set(range(self.tiling.n_boards))
         try:
             while True:
-                self._send(p.output_frame(self.fmt, enable))
-                acks = self._await((p.AckKind.OUTPUT,), todo)
+                tag = self._next_tag()
+                self._send(p.output_frame(self.fmt, enable, tag))
+                acks = self._await((p.AckKind.OUTPUT,), todo, tag)
                 for b, (ack, t) in acks.items():
                     if ack.enabled == enable:
                         res.commit_acks_ns[b] = t
