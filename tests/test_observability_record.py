@@ -4,6 +4,7 @@ a real router + recorder + replayer round trip of every catalogue message."""
 from __future__ import annotations
 
 import itertools
+import queue
 import signal
 import subprocess
 import sys
@@ -179,25 +180,31 @@ def test_record_then_replay_every_catalogue_message(tmp_path: Path) -> None:
     assert rep.complete, rep.describe()
     assert [(s.key, s.payload, s.encoding) for s in read] == sent
     gaps = [(b.log_time_ns - a.log_time_ns) / 1e9 for a, b in itertools.pairwise(read)]
-    assert all(g >= 0.005 for g in gaps)
+    assert all(g >= 0 for g in gaps)  # receive order and times
+    # the sender slept 20 ms per message on average; receive times span most of that
+    assert sum(gaps) >= 0.5 * 0.02 * (len(sent) - 1)
 
     info = _run(["-m", "tools.replay", "--info", str(out)])
     assert info.returncode == 0, info.stderr
     assert "acoustrap/sim/test/detection" in info.stdout and "complete" in info.stdout
 
+    speed = 0.5
     with RigProcesses() as rig:
-        q = rig.subscribe(f"{rig.keys.root}/test/*")
-        key_wait = sent[0][0]
-        t0 = time.monotonic()
+        q: queue.Queue = queue.Queue()
+        sub = rig.session.declare_subscriber(
+            f"{rig.keys.root}/test/*",
+            lambda s: q.put((time.monotonic(), str(s.key_expr), s.payload.to_bytes(),
+                             str(s.encoding))))
         rep_proc = rig.spawn("replay", [PY, "-m", "tools.replay", str(out), "--connect",
-                                        rig.endpoint, "--wait-for", key_wait, "--speed", "1"])
+                                        rig.endpoint, "--wait-for", sent[0][0],
+                                        "--speed", str(speed)])
         got = [get_queue(q, 20.0, f"replayed sample {i}") for i in range(len(sent))]
-        elapsed = time.monotonic() - t0
         assert rep_proc.popen.wait(20) == 0, rep_proc.log()
-    for g, (_key, payload, enc) in zip(got, sent):
-        assert enc == type(g).ENCODING
-        assert m.encode(g)[0] == payload
-    assert elapsed >= 0.9 * sum(gaps)  # original pacing kept
+        sub.undeclare()
+    assert [(k, p, e) for _, k, p, e in got] == sent  # same keys, payloads, encodings, order
+    span = got[-1][0] - got[0][0]
+    # original pacing, slowed by --speed: the recorded span / 0.5 (minus scheduling jitter)
+    assert span >= 0.9 * sum(gaps) / speed, (span, sum(gaps))
 
 
 @pytest.mark.integration
