@@ -102,11 +102,25 @@ def test_stiffness_scales_with_volume_in_gorkov() -> None:
 
 
 @pytest.mark.parametrize("corner", [(0, 0, 0), (1, 1, 1), (0, 1, 1), (1, 0, 0), (0.5, 0.5, 0.5)])
-def test_tuned_octahedron_holds_ps_across_the_workspace(corner: tuple[float, ...]) -> None:
+def test_tuned_octahedron_stiff_and_lifting_across_the_workspace(corner: tuple[float, ...]) -> None:
+    """Positive diagonal stiffness and lift > W at the commanded point everywhere (what the
+    tuning optimises); holding under gravity is a stronger condition, tested below."""
     pos = LO + (HI - LO) * np.array(corner)
     phases = synthesize("octahedron", GEOM, pos)
     assert np.all(stiffness(GEOM, phases, pos, PS400, MEDIUM)[0] > 0)
     assert lift_ratio(GEOM, phases, pos, PS400, MEDIUM, depth_m=2e-3, samples=41) > 1.0
+
+
+@pytest.mark.parametrize("z", [0.025, 0.0375, 0.050])
+def test_tuned_octahedron_holds_ps_on_the_array_axis_but_not_at_the_far_corner(z: float) -> None:
+    """As the trap report finds: held under gravity near the array's axis (x, y = 25, 25 mm),
+    not in the workspace's far corners, where a soft tilted mode lets the particle slide out
+    (docs/acoustics.md, 'Where the octahedral trap holds PS')."""
+    axis = np.array([0.025, 0.025, z])
+    assert assess_hold(GEOM, synthesize("octahedron", GEOM, axis), axis, PS400, MEDIUM).holds
+    corner = np.array([LO[0], LO[1], z])
+    r = assess_hold(GEOM, synthesize("octahedron", GEOM, corner), corner, PS400, MEDIUM)
+    assert not r.holds
 
 
 def test_holds_with_gravity_at_the_workspace_centre() -> None:

@@ -4,8 +4,11 @@ For every trap kind × particle (PS 400 µm, PS 520 µm, PDMS 500 µm, PDMS 700 
 positions over ``rig.workspace`` (``--grid`` per axis, corners included), in the Gor'kov model
 (ka ≪ 1 assumed; these particles have ka = 2-3.4: model figures, see docs/acoustics.md):
 
+- holds: a stable equilibrium under gravity within 2 mm of the commanded position (it may lie
+  off the trap's centre: e.g. PS beside a focus, PDMS in a lobe of a twin trap);
 - stiffness K_x, K_y, K_z = −∂F_a/∂x_a at the equilibrium under gravity (N/m);
-- equilibrium offset from the commanded position (Newton on F_acoustic − W e_z = 0);
+- equilibrium offset from the commanded position (Newton on F_acoustic − W e_z = 0; where
+  the particle is not held, the last iterate, shown as "-" in the table);
 - lift = peak upward acoustic force on the line below the commanded point / net weight;
 - |p| at the commanded point and at the trap's foci (octahedron vertices; the focus itself;
   the ring maximum of vortex and twin).
@@ -262,9 +265,10 @@ def main(argv: list[str] | None = None) -> int:
     for r in headline:
         k = np.array(r["stiffness_n_m"]) * 1e3
         off = np.array(r["equilibrium_offset_m"]) * 1e6
+        where = f"{off[0]:7.0f},{off[1]:6.0f},{off[2]:7.0f}" if r["holds"] else f"{'-':>22s}"
         print(
             f"{r['kind']:17s} {r['particle']:12s} {'yes' if r['holds'] else 'no':5s} "
-            f"{k[0]:9.3f} {k[1]:9.3f} {k[2]:9.4f} {off[0]:7.0f},{off[1]:6.0f},{off[2]:7.0f} "
+            f"{k[0]:9.3f} {k[1]:9.3f} {k[2]:9.4f} {where} "
             f"{r['lift_ratio']:7.2f} {r['p_centre_pa'] / 1e3:9.1f} "
             f"{np.mean(r['p_foci_pa']) / 1e3:12.1f}"
         )
@@ -273,7 +277,7 @@ def main(argv: list[str] | None = None) -> int:
     print(f"\nover {len(positions)} positions in the workspace:")
     print(
         f"{'trap':17s} {'particle':12s} {'holds':>9s} {'min lift/W':>10s} "
-        f"{'min K (mN/m)':>13s} {'max |offset| µm':>16s}"
+        f"{'min K (mN/m)':>13s} {'max |offset| µm, held':>22s}"
     )
     for kind in kinds:
         for part in PARTICLES:
@@ -281,7 +285,8 @@ def main(argv: list[str] | None = None) -> int:
             n_hold = sum(r["holds"] for r in rs)
             min_lift = min(r["lift_ratio"] for r in rs)
             min_k = min(min(r["stiffness_n_m"]) for r in rs)
-            max_off = max(float(np.linalg.norm(r["equilibrium_offset_m"])) for r in rs)
+            held = [float(np.linalg.norm(r["equilibrium_offset_m"])) for r in rs if r["holds"]]
+            max_off = max(held) if held else float("nan")
             summary.append(
                 {
                     "kind": kind,
@@ -290,12 +295,12 @@ def main(argv: list[str] | None = None) -> int:
                     "positions": len(rs),
                     "min_lift_ratio": min_lift,
                     "min_stiffness_n_m": min_k,
-                    "max_offset_m": max_off,
+                    "max_offset_m_held": None if np.isnan(max_off) else max_off,
                 }
             )
             print(
                 f"{kind:17s} {part.label:12s} {n_hold:4d}/{len(rs):<4d} {min_lift:10.2f} "
-                f"{min_k * 1e3:13.4f} {max_off * 1e6:16.0f}"
+                f"{min_k * 1e3:13.4f} {max_off * 1e6:22.0f}"
             )
     pictures = {}
     if args.png:

@@ -73,6 +73,26 @@ def lift_ratio(
     return float(np.max(fz) / particle.net_weight_n(medium))
 
 
+def _force_and_jacobian(
+    geom: ArrayGeometry,
+    phases: np.ndarray,
+    point_m: np.ndarray,
+    particle: Particle,
+    medium: MediumConfig,
+    amplitude: float | np.ndarray | None = None,
+) -> tuple[np.ndarray, np.ndarray]:
+    """Acoustic force (3,) N at one point and ∂F_a/∂x_b (3, 3) N/m there by central
+    differences (step λ/64) of the analytic force; one propagation of 7 points."""
+    h = geom.wavelength_m / 64.0
+    pts = np.repeat(np.asarray(point_m, dtype=float)[None, :], 7, axis=0)
+    for b in range(3):
+        pts[1 + 2 * b, b] += h
+        pts[2 + 2 * b, b] -= h
+    f = gorkov_force(geom, phases, pts, particle, medium, amplitude)
+    jac = np.stack([(f[1 + 2 * b] - f[2 + 2 * b]) / (2 * h) for b in range(3)], axis=1)
+    return f[0], jac
+
+
 def jacobian(
     geom: ArrayGeometry,
     phases: np.ndarray,
@@ -82,13 +102,7 @@ def jacobian(
     amplitude: float | np.ndarray | None = None,
 ) -> np.ndarray:
     """∂F_a/∂x_b (3, 3) N/m at one point, central differences (step λ/64) of the analytic force."""
-    h = geom.wavelength_m / 64.0
-    pts = np.repeat(np.asarray(point_m, dtype=float)[None, :], 6, axis=0)
-    for b in range(3):
-        pts[2 * b, b] += h
-        pts[2 * b + 1, b] -= h
-    f = gorkov_force(geom, phases, pts, particle, medium, amplitude)
-    return np.stack([(f[2 * b] - f[2 * b + 1]) / (2 * h) for b in range(3)], axis=1)
+    return _force_and_jacobian(geom, phases, point_m, particle, medium, amplitude)[1]
 
 
 def equilibrium(
@@ -98,7 +112,7 @@ def equilibrium(
     particle: Particle,
     medium: MediumConfig,
     amplitude: float | np.ndarray | None = None,
-    max_iter: int = 12,
+    max_iter: int = 25,
     max_offset_m: float = 2.0e-3,
 ) -> tuple[np.ndarray, bool]:
     """Newton search for F_acoustic − W e_z = 0 from ``start_m``; steps limited to λ/8.
@@ -111,8 +125,8 @@ def equilibrium(
     x = start.copy()
     lim = geom.wavelength_m / 8.0
     for _ in range(max_iter):
-        f = net_force(geom, phases, x[None, :], particle, medium, amplitude)[0]
-        jac = jacobian(geom, phases, x, particle, medium, amplitude)
+        f, jac = _force_and_jacobian(geom, phases, x, particle, medium, amplitude)
+        f[2] -= w
         stable = bool(np.all(np.linalg.eigvalsh(0.5 * (jac + jac.T)) < 0))
         if np.linalg.norm(f) < 1e-3 * abs(w):
             return x, stable
