@@ -94,14 +94,16 @@ def test_dead_board_gives_a_clear_error_and_the_array_keeps_the_old_hologram() -
                for b in core.boards)
 
 
-def test_slow_board_within_margin_needs_no_retry_beyond_it_is_retried() -> None:
+def test_slow_board_within_margin_is_fine_beyond_it_fails_clearly() -> None:
     _, _, sender = rig(FaultConfig(slow_boards="3", slow_delay_s=0.005), ack_margin_s=0.02)
     levels = np.ones((TILING.ny, TILING.nx), np.uint16)
     res = sender.apply(levels, 8)
     assert res.ok and res.retries == 0
-    _, _, sender = rig(FaultConfig(slow_boards="3", slow_delay_s=0.03), ack_margin_s=0.02)
+    # answers later than the deadline never count (they answer an earlier request)
+    _, _, sender = rig(FaultConfig(slow_boards="3", slow_delay_s=0.03), ack_margin_s=0.02,
+                       max_retries=2)
     res = sender.apply(levels, 8)
-    assert res.ok and res.retries >= 1
+    assert not res.ok and res.retries == 2 and "board 3: no ACK" in res.error
 
 
 def test_superseded_mid_transfer_is_never_committed_when_aborting() -> None:
