@@ -191,8 +191,11 @@ def test_viz_process_saves_the_expected_entities(tmp_path: Path) -> None:
             deadline = time.monotonic() + 20
             while True:
                 st = rig.status("viz")
-                if st.counters.get("out", 0) >= len(msgs) - 2 and st.counters.get(
-                        "field_slices", 0) >= 1:
+                c = st.counters
+                # every message drawn, except previews replaced by newer ones (counted)
+                handled = c.get("out", 0) + sum(c.get(f"dropped_stale.preview_{x}", 0)
+                                                for x in "HV")
+                if handled >= len(msgs) and c.get("field_slices", 0) >= 1:
                     break
                 assert time.monotonic() < deadline, st
                 time.sleep(0.1)
