@@ -215,8 +215,14 @@ def bench_service(duration_s: float, cameras: bool, consumers: str) -> dict[str,
             "publish_ms_per_frame": d1.get("publish_ms_per_frame"),
             "particle_held_offset_m": (truth.position_m - FOCUS).tolist(),
             "load_average_1min_end": os.getloadavg()[0],
-            # CPU-seconds the simulator used per wall second: < 1 means one free core suffices
+            # CPU-seconds the simulator got per wall second (what the scheduler granted)
             "simulator_cpu_per_s": None if cpu0 is None or cpu1 is None else (cpu1 - cpu0) / wall,
+            # CPU-seconds per second its work needs: steps/s × CPU per step + frames/s × CPU
+            # per frame (thread CPU time, independent of the machine's load); < 1: one core
+            "simulator_cpu_needed_per_s": (
+                d1["physics_step_cpu_us"]["mean"] * 1e-6 / float(d1.get("dt_s", 1e-3))
+                + (2 * rig_cfg.camera.fps * d1["frame_cpu_ms"]["mean"] * 1e-3 if cameras else 0)
+            ),
             "cpu_count": os.cpu_count(),
         })
         received: dict[str, Any] = {}
@@ -290,7 +296,9 @@ def print_table(res: dict[str, Any]) -> None:
         print(f"  service {name[8:]:<14} RTF {s['real_time_factor']:.3f} over "
               f"{s['duration_s']:.1f} s, lag {s['lag_s']} s, consumers {s['consumers']}, "
               f"load average {s['load_average_1min_start']:.1f}→{s['load_average_1min_end']:.1f}"
-              f" on {s['cpu_count']} CPUs; simulator used {s['simulator_cpu_per_s']:.2f} CPU-s/s")
+              f" on {s['cpu_count']} CPUs")
+        print(f"    simulator CPU: needs {s['simulator_cpu_needed_per_s']:.2f} CPU-s/s, "
+              f"got {s['simulator_cpu_per_s']:.2f}")
         if s["cameras"]:
             print(f"    frames published {s['frames_published']} of {s['frames_expected']} "
                   f"(lost by scenario {s['frames_dropped_scenario']}, late {s['frames_late']}); "

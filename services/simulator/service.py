@@ -182,6 +182,9 @@ class SimulatorService(Service):
         self.render_s = RunningStat()
         self.publish_s = RunningStat()
         self.step_s = RunningStat()
+        # CPU time of the working thread (what the work needs, whatever the machine's load)
+        self.step_cpu_s = RunningStat()
+        self.frame_cpu_s = RunningStat()
         self.hydrophone_msg = getattr(m, "HydrophoneReading", None)
         self.render_slot = LatestSlot(on_drop=lambda: self.count("frames_late", 2))
         self._slots.append(self.render_slot)  # closed by the runtime on shutdown
@@ -347,13 +350,14 @@ class SimulatorService(Service):
                 continue
             to_trigger = max(1, math.ceil((next_trigger - clock) / dt - 1e-9))
             n = min(behind, batch, to_trigger)
-            t0 = time.perf_counter()
+            t0, c0 = time.perf_counter(), time.thread_time()
             try:
                 with self.world_lock:
                     self.twin.step(n)
             except UnstableError as exc:
                 self.error(str(exc), counter="unstable")
             self.step_s.add((time.perf_counter() - t0) / n)
+            self.step_cpu_s.add((time.thread_time() - c0) / n)
             clock_steps += n
             self.count("steps", n)
 
@@ -386,7 +390,7 @@ class SimulatorService(Service):
 
     def publish_frames(self, trigger_id: int, capture_ns: int, scene: Any) -> None:
         assert self.camera_pair is not None
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.thread_time()
         shots = self.camera_pair.shoot(scene, self.twin.rng["imaging"], reuse=True)
         self.render_s.add((time.perf_counter() - t0) / max(1, len(shots)))
         trace = m.Trace(
@@ -409,6 +413,7 @@ class SimulatorService(Service):
             )
             self.publish_s.add(time.perf_counter() - t1)
             self.count("frames_published")
+        self.frame_cpu_s.add((time.thread_time() - c0) / max(1, len(shots)))
 
     def details(self) -> Any:
         twin = getattr(self, "twin", None)
@@ -419,10 +424,13 @@ class SimulatorService(Service):
             "particle": twin.particle.label,
             "episode": twin.episode,
             "sim_time_s": round(twin.sim_time_s, 6),
+            "dt_s": twin.dt_s,
             "trigger_id": self.trigger_id,
             "real_time_factor": round(self.rtf, 4),
             "lag_s": round(self.lag_s, 4),
             "physics_step_us": self.step_s.summary(1e6),
+            "physics_step_cpu_us": self.step_cpu_s.summary(1e6),
+            "frame_cpu_ms": self.frame_cpu_s.summary(1e3),  # render + encode + publish, CPU
             "render_ms_per_frame": self.render_s.summary(1e3),
             "publish_ms_per_frame": self.publish_s.summary(1e3),
             "field_anchors": twin.field.anchors,
