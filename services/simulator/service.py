@@ -314,6 +314,17 @@ class SimulatorService(Service):
 
     # -- the physics / trigger loop -------------------------------------------------------------
     def loop(self) -> None:
+        """The physics thread: :meth:`pace`, restarted (after a logged error) should anything
+        unexpected escape it, so that the world never silently stops."""
+        while not self.stop_event.is_set():
+            try:
+                self.pace()
+            except Exception as exc:
+                self.log.exception("physics loop failed")
+                self.error(f"physics loop failed: {type(exc).__name__}: {exc}")
+                self.stop_event.wait(0.5)
+
+    def pace(self) -> None:
         """Keep the world in step with the wall clock and fire the common camera trigger."""
         dt = self.twin.dt_s
         period = 1.0 / self.rig.camera.fps
