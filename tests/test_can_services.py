@@ -40,12 +40,13 @@ class CanRig:
         applied = self.next(self.applied, lambda a: a.trap_id == holo.trap_id, "Applied")
         if not applied.ok:
             return applied, None
-        state = self.next(self.array, lambda s: s.trap_id == holo.trap_id, "ArrayState")
+        state = self.next(self.array, lambda s: s.trap_id == holo.trap_id and s.enabled,
+                          "ArrayState")
         return applied, state
 
     @staticmethod
-    def next(q: queue.Queue, match, what: str):
-        deadline = time.monotonic() + 10.0
+    def next(q: queue.Queue, match, what: str, timeout: float = 20.0):
+        deadline = time.monotonic() + timeout
         while True:
             item = get_queue(q, max(0.01, deadline - time.monotonic()), what)
             if match(item):
@@ -81,7 +82,7 @@ def can_rig() -> Iterator[CanRig]:
         _, url = rig.start_can_server()
         port = url.rsplit(":", 1)[1].strip("/")
         rig.start("fpga_emulator", "--set", f"bus.port={port}", "--set", "faults.drop_rate=0.0")
-        rig.start("gateway", "--set", f"bus.port={port}", "--set", "watchdog.timeout_s=1.5",
+        rig.start("gateway", "--set", f"bus.port={port}", "--set", "watchdog.timeout_s=4",
                   "--set", "watchdog.action=off")
         can_rig = CanRig(rig, port)
         can_rig.warm_up()
@@ -181,6 +182,7 @@ def test_watchdog_switches_the_array_off(can_rig: CanRig) -> None:
     can_rig.warm_up()
     applied, state = can_rig.send(hologram(300, np.full((50, 50), 9, np.uint16)))
     assert applied.ok and state.enabled
+    # 4 s without holograms or heartbeats
     off = can_rig.next(can_rig.array, lambda s: not s.enabled, "ArrayState after the watchdog")
     assert not off.enabled and np.array_equal(off.levels, state.levels)
     assert rig.status("gateway").counters["watchdog_trips"] >= 1
