@@ -202,3 +202,33 @@ def test_can_log_decodes_with_the_dbc(
     acks = [s for fid, s in decoded if fid == p.ACK_BASE + 2]
     assert acks and acks[0]["Kind"] == "BUFFER" and acks[0]["Crc32"] == p.crc32(stream)
     assert any(fid == p.ID_COMMIT for fid, _ in decoded)
+
+
+def test_bus_arguments_from_configuration() -> None:
+    from common.can.bus import BusConfig, bus_kwargs
+
+    remote = bus_kwargs(BusConfig(interface="remote", port=5555, channel="x"), True, 500_000,
+                        2_000_000)
+    assert remote == {"interface": "remote", "channel": "ws://127.0.0.1:5555/x",
+                      "bitrate": 500_000, "fd": True, "data_bitrate": 2_000_000}
+    assert bus_kwargs(BusConfig(interface="socketcan", channel="can0"), False, 500_000,
+                      2_000_000) == {"interface": "socketcan", "channel": "can0", "fd": False}
+    pcan = bus_kwargs(BusConfig(interface="pcan", channel="PCAN_USBBUS1"), True, 500_000,
+                      2_000_000)
+    assert pcan["timing"].nom_bitrate == 500_000 and pcan["timing"].data_bitrate == 2_000_000
+    with pytest.raises(ValueError, match=r"bus\.interface = 'usb'"):
+        bus_kwargs(BusConfig(interface="usb"), False, 500_000, 2_000_000)
+
+
+def test_virtual_bus_link_carries_frames() -> None:
+    from common.can.bus import BusConfig, BusLink, open_bus
+
+    cfg = BusConfig(interface="virtual", channel="test_can_protocol")
+    a, b = (BusLink(open_bus(cfg, True, 500_000, 2_000_000), cfg) for _ in range(2))
+    try:
+        frame = Frame(p.CHUNK_FD_BASE + 1, bytes(range(64)), is_fd=True, brs=True)
+        a.send(frame)
+        assert b.recv(1.0) == frame
+    finally:
+        a.close()
+        b.close()
