@@ -4,8 +4,10 @@ ArrayState from the FPGA side trapping the particle, refusals, clean exit."""
 
 from __future__ import annotations
 
+import queue
 import signal
 import time
+from collections.abc import Callable
 
 import numpy as np
 import pytest
@@ -24,14 +26,21 @@ pytestmark = pytest.mark.integration
 FOCUS = np.array([0.025, 0.025, 0.040])
 
 
-def drain(q, seconds: float) -> list:
+def drain(q, seconds: float, enough: Callable[[list], bool] | None = None) -> list:
+    """Messages from ``q`` for ``seconds`` (or until ``enough(messages)``)."""
     out, end = [], time.monotonic() + seconds
-    while time.monotonic() < end:
+    while time.monotonic() < end and not (enough and enough(out)):
         try:
             out.append(q.get(timeout=max(0.01, end - time.monotonic())))
-        except Exception:
+        except queue.Empty:
             break
     return out
+
+
+def pairs_of(frames: list) -> int:
+    """How many trigger ids have both cameras' frames."""
+    ids = {c: {f.trace.trigger_id for f in frames if f.camera == c} for c in ("H", "V")}
+    return len(ids["H"] & ids["V"])
 
 
 def test_simulator_service_end_to_end() -> None:
@@ -47,11 +56,11 @@ def test_simulator_service_end_to_end() -> None:
         t = sim.truth()
         assert not t.present and t.material == "PDMS" and t.diameter_m == pytest.approx(700e-6)
 
-        # frames: both cameras, full size, one trigger id per pair, ~15 FPS
-        got = drain(frames, 2.0)
+        # frames: both cameras, full size, one trigger id per pair, on the 15 FPS trigger
+        # (a loaded machine may skip late triggers: those are counted, pace is the bench's job)
+        got = drain(frames, 20.0, lambda fs: pairs_of(fs) >= 15)
         by_cam = {c: [f for f in got if f.camera == c] for c in ("H", "V")}
         for cam, fs in by_cam.items():
-            # 30 expected in 2 s at 15 FPS; a loaded machine may skip late ones (counted)
             assert len(fs) >= 15, (cam, len(fs))
             assert fs[0].image.shape == (rig_cfg.camera.height, rig_cfg.camera.width)
             assert fs[0].image.dtype == np.uint8
@@ -59,13 +68,17 @@ def test_simulator_service_end_to_end() -> None:
             assert ids == sorted(ids) and min(ids) >= 1
             cap = fs[-1].trace.stamp_of("capture")
             assert cap is not None and cap.t_ns == fs[-1].trace.capture_ns
-        ids_h = {f.trace.trigger_id for f in by_cam["H"]}
-        common = ids_h & {f.trace.trigger_id for f in by_cam["V"]}
-        assert len(common) >= 8
+        common = {f.trace.trigger_id for f in by_cam["H"]} & {
+            f.trace.trigger_id for f in by_cam["V"]}
+        assert len(common) >= 15
         pair = [f for f in got if f.trace.trigger_id == max(common)]
         assert pair[0].trace.capture_ns == pair[1].trace.capture_ns
-        period = np.diff(sorted({f.trace.capture_ns for f in by_cam["H"]})) * 1e-9
-        assert np.median(period) == pytest.approx(1.0 / rig_cfg.camera.fps, rel=0.02)
+        # consecutive triggers are 1/fps apart in capture time (a re-alignment of the clock
+        # after a long stall, counted as resyncs, is the only exception)
+        caps = {f.trace.trigger_id: f.trace.capture_ns for f in by_cam["H"]}
+        steps = [(caps[i + 1] - caps[i]) * 1e-9 for i in caps if i + 1 in caps]
+        on_grid = [abs(s - 1.0 / rig_cfg.camera.fps) < 1e-6 for s in steps]
+        assert len(steps) >= 5 and np.mean(on_grid) >= 0.8
 
         # drop 5 mm above the focus; the array is off: it falls
         t = sim.drop(FOCUS + np.array([0.0, 0.0, 0.005]), [0.0, 0.0, 0.0])
@@ -75,22 +88,27 @@ def test_simulator_service_end_to_end() -> None:
         # the FPGA boards commit a focus at FOCUS: the particle is caught near it
         geom = ArrayGeometry.from_rig(rig_cfg)
         levels = quantise(synthesize("focus", geom, FOCUS), 8).reshape(geom.ny, geom.nx)
-        sim.drop(FOCUS + np.array([0.0002, 0.0, 0.003]), [0.0, 0.0, -0.003])
         rig.wait_subscribers(k.topic("fpga", Topic.ARRAY))
         rig.put(k.topic("fpga", Topic.ARRAY), m.ArrayState(
             trap_id=7, levels=levels, bits=8, enabled=True, commit_ns=time.time_ns()))
-        wait_for(lambda: sim.truth().array_trap_id == 7, 5.0, "hologram applied")
-        time.sleep(2.0)
-        t = sim.truth()
-        assert t.array_enabled and t.present
-        assert np.hypot(*(t.position_m - FOCUS)[:2]) < 50e-6
-        assert abs(t.position_m[2] - FOCUS[2]) < 1.5e-3
-        assert np.linalg.norm(t.velocity_m_s) < 1e-3
+        wait_for(lambda: sim.truth().array_trap_id == 7, 10.0, "hologram applied")
+
+        def held() -> m.SimTruth | None:
+            t = sim.truth()
+            ok = (t.sim_time_s > 1.0 and np.hypot(*(t.position_m - FOCUS)[:2]) < 50e-6
+                  and abs(t.position_m[2] - FOCUS[2]) < 1.5e-3
+                  and np.linalg.norm(t.velocity_m_s) < 1e-3)
+            return t if ok else None
+
+        sim.reset()  # episode clock from 0, the hologram stays applied
+        sim.drop(FOCUS + np.array([0.0002, 0.0, 0.003]), [0.0, 0.0, -0.003])
+        t = wait_for(held, 20.0, "particle held near the focus")
+        assert t.array_enabled and t.present and t.array_trap_id == 7
 
         # truth is also published, at the trigger rate, with the trigger id
-        ts = drain(truths, 1.0)
+        ts = drain(truths, 10.0, lambda ts: len(ts) >= 10)
         assert len(ts) >= 10 and ts[-1].trigger_id > ts[0].trigger_id
-        assert ts[-1].real_time_factor > 0.5  # pace itself is measured by bench_simulator
+        assert ts[-1].real_time_factor > 0.0  # pace itself is measured by bench_simulator
 
         # refusals name the parameter; the service keeps running
         with pytest.raises(SimulatorError, match="give all or none"):
@@ -112,12 +130,12 @@ def test_simulator_service_end_to_end() -> None:
 
         # reset: new episode, no particle
         t = sim.reset(seed=5)
-        assert not t.present and t.episode == 1 and t.sim_time_s == 0.0
+        assert not t.present and t.episode == 2 and t.sim_time_s == 0.0
 
         st = rig.status("simulator")
         assert st.state == "running"
-        assert st.counters["frames_published"] >= 40 and st.counters["queries_refused"] >= 4
+        assert st.counters["frames_published"] >= 30 and st.counters["queries_refused"] >= 4
         assert st.counters["holograms_applied"] == 1
-        assert st.details["real_time_factor"] > 0.5
+        assert 0.0 < st.details["real_time_factor"] < 1.1
 
         assert proc.stop(signal.SIGTERM) == 0, proc.log()
