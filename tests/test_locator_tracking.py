@@ -308,3 +308,16 @@ def test_a_restarted_trigger_count_starts_the_pairer_over() -> None:
     # A genuinely late detection (older id, older capture) is still refused.
     old = det("H", 0, uv[:2], T0)
     assert loc.on_detection(old, t_ns) == [] and loc.counters["late"] == 1
+
+
+def test_prediction_stops_at_the_tank_bottom() -> None:
+    """A particle falling at 6 mm/s, 0.5 mm above the array (z = 0): predicted 150 ms ahead
+    it is on the bottom (z = radius 0.2 mm, vz = 0), not 0.4 mm inside the array."""
+    trk = KalmanTracker(TrackerConfig(), MODEL.reference_xyz_m,
+                        (np.array(RIG.tank.min_m) + 2e-4, np.array(RIG.tank.max_m) - 2e-4))
+    trk.estimate = Estimate(T0, np.array([0.02, 0.02, 5e-4, 0.0, 0.0, -0.006, 0, 0, 0]),
+                            np.eye(9) * 1e-10)
+    fut = trk.predict(T0 + 150_000_000)
+    assert fut.position_m[2] == pytest.approx(2e-4)
+    assert fut.velocity_m_s[2] == 0.0
+    assert fut.position_m[0] == pytest.approx(0.02)

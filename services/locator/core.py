@@ -112,7 +112,10 @@ class Locator:
         # whatever model is configured.
         self.model: CameraModel = self.calibration.model("jacobian")
         prior_xyz = np.array(rig.calibration_prior.reference_xyz_m)
-        self.kalman = KalmanTracker(config.tracker, prior_xyz)
+        # The smallest particle of the paper is 400 µm: its centre stays 0.2 mm off the walls.
+        radius = 0.2e-3
+        box = (np.array(rig.tank.min_m) + radius, np.array(rig.tank.max_m) - radius)
+        self.kalman = KalmanTracker(config.tracker, prior_xyz, box)
         self.eq4 = ThreeFramePredictor(self._position_sigma(prior_xyz), config.tracker.max_gap_s)
         self.traps: OrderedDict[int, m.TrapCommand] = OrderedDict()
         self.active_trap: m.TrapCommand | None = None

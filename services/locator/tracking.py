@@ -151,9 +151,18 @@ class KalmanTracker:
 
     method = "kalman"
 
-    def __init__(self, config: TrackerConfig, prior_xyz_m: np.ndarray) -> None:
+    def __init__(
+        self,
+        config: TrackerConfig,
+        prior_xyz_m: np.ndarray,
+        box_m: tuple[np.ndarray, np.ndarray] | None = None,
+    ) -> None:
+        """``box_m`` = (low, high) corners (m) the particle's centre cannot leave (the tank
+        less the particle's radius): a prediction is stopped at its walls, as the particle
+        is, instead of being extrapolated through the array while only camera V sees it."""
         self.config = config
         self.prior_xyz_m = np.asarray(prior_xyz_m, dtype=np.float64)
+        self.box_m = None if box_m is None else (np.asarray(box_m[0]), np.asarray(box_m[1]))
         self.trap_m: np.ndarray | None = None
         self.estimate: Estimate | None = None
         self.rejections_in_row = 0
@@ -185,6 +194,12 @@ class KalmanTracker:
         if held and self.trap_m is not None:
             shift[:3] = self.trap_m  # the model is linear in p − p_trap
         x = shift + F @ (est.x - shift)
+        if self.box_m is not None:
+            lo, hi = self.box_m
+            below, above = x[:3] < lo, x[:3] > hi
+            x[:3] = np.clip(x[:3], lo, hi)
+            # At a wall the particle stops moving into it (the simulator's wall rule too).
+            x[3:6][(below & (x[3:6] < 0)) | (above & (x[3:6] > 0))] = 0.0
         P = F @ est.P @ F.T + Q
         return Estimate(t_ns, x, 0.5 * (P + P.T), held)
 
