@@ -64,7 +64,10 @@ class HologramService(Service):
         }
 
     def details(self) -> Any:
-        return {"bits": self.builder.bits, "last": self.last, "synth_ms_max": self.synth_ms_max}
+        builder = getattr(self, "builder", None)  # the status queryable exists before setup()
+        if builder is None:
+            return None
+        return {"bits": builder.bits, "last": self.last, "synth_ms_max": self.synth_ms_max}
 
 
 if __name__ == "__main__":
