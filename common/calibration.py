@@ -743,3 +743,67 @@ def calibrate_from_points(
         holdout_m=holdout,
         notes=notes,
     )
+
+
+# ---------------------------------------------------------------------------------------
+# The Calibration message (Zenoh key calibration/calibration)
+
+
+def to_message(cal: CalibrationFile) -> Any:
+    """The catalogue ``Calibration`` message of a calibration (needs the Jacobian model;
+    the projective matrices travel when present). Residual and held-out figures are those
+    of the default model."""
+    from common import messages as m
+
+    if cal.jacobian is None:
+        raise CalibrationError("field 'models.jacobian' is missing: the message always carries J")
+    res = cal.residuals_px.get(cal.default_model, {})
+    hold = cal.holdout_m.get(cal.default_model, {})
+    return m.Calibration(
+        rig=cal.rig,
+        model=cal.default_model,
+        format_version=FORMAT_VERSION,
+        created=cal.created_utc,
+        jacobian_px_per_m=cal.jacobian.jacobian_px_per_m.copy(),
+        reference_xyz_m=cal.jacobian.reference_xyz_m.copy(),
+        reference_uv_px=cal.jacobian.reference_uv_px.copy(),
+        projection_h=None if cal.projective is None else cal.projective.P_H.copy(),
+        projection_v=None if cal.projective is None else cal.projective.P_V.copy(),
+        residual_rms_px=float(res.get("rms", 0.0)),
+        holdout_rms_m=min(1.0, float(hold.get("rms", 0.0))),
+        n_points=sum(not p.held_out for p in cal.points),
+    )
+
+
+def from_message(msg: Any, expected_rig: str | None = None) -> CalibrationFile:
+    """A :class:`CalibrationFile` (without its points) from a received ``Calibration``."""
+    if msg.format_version != FORMAT_VERSION:
+        raise CalibrationError(
+            f"field 'format_version' = {msg.format_version!r}: this reader understands "
+            f"{FORMAT_VERSION}"
+        )
+    if expected_rig is not None and msg.rig != expected_rig:
+        raise CalibrationError(
+            f"field 'rig' = {msg.rig!r}: this calibration belongs to another rig (expected "
+            f"{expected_rig!r})"
+        )
+    jac = JacobianModel(msg.jacobian_px_per_m, msg.reference_xyz_m, msg.reference_uv_px)
+    proj = None
+    if msg.projection_h is not None and msg.projection_v is not None:
+        proj = ProjectiveModel(msg.projection_h, msg.projection_v)
+    if msg.model == "projective" and proj is None:
+        raise CalibrationError(
+            "field 'model' = 'projective': the message carries no projection_h/projection_v"
+        )
+    stats = {"rms": float(msg.residual_rms_px), "max": float(msg.residual_rms_px), "n": 0}
+    hold = {"rms": float(msg.holdout_rms_m), "max": float(msg.holdout_rms_m), "n": 0}
+    return CalibrationFile(
+        rig=msg.rig,
+        created_utc=msg.created,
+        default_model=msg.model,
+        jacobian=jac,
+        projective=proj,
+        residuals_px={msg.model: stats},
+        holdout_m={msg.model: hold},
+        notes="received as a Calibration message (max figures are the RMS: not carried)",
+    )
