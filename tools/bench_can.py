@@ -9,8 +9,8 @@ paper's rig (50 × 50 elements, 2 × 2 boards), with single-focus holograms (Eq.
 - measured hologram-to-commit through the real processes (router, python-can-remote server,
   gateway, FPGA emulator): from the gateway receiving the hologram (its ``gateway`` trace
   stamp) to the emulator's commit (``ArrayState.commit_ns``), median and p90 over the runs;
-- POH/s sustained: holograms published at 200 Hz for a few seconds (latest wins), commits
-  per second counted from the gateway's ``Applied`` events.
+- POH/s sustained: holograms published at 1.5 × the model's rate for a few seconds (latest
+  wins: the surplus is dropped), commits per second counted from the gateway's ``Applied``.
 
 Baseline measured in the same run: the same gateway without transmit pacing
 (``sender.tx_window_s = 0``: every frame of a hologram handed to the bus in one burst, the
@@ -141,8 +141,9 @@ def measure_latency(rig: LoopbackRig, holos: list[np.ndarray], bits: int, first_
 
 
 def measure_sustained(rig: LoopbackRig, holos: list[np.ndarray], bits: int, first_id: int,
-                      seconds: float, rate_hz: float = 200.0) -> float:
-    """Publish at ``rate_hz`` for ``seconds``; committed holograms per second."""
+                      seconds: float, rate_hz: float) -> float:
+    """Publish at ``rate_hz`` (above what the link carries) for ``seconds``; committed
+    holograms per second."""
     key = rig.keys.topic("hologram", Topic.PHASES)
     applied = rig.subscribe(rig.keys.topic("gateway", Topic.APPLIED), m.Applied)
     rig.wait_subscribers(key)
@@ -194,7 +195,9 @@ def run_case(case: Case, n: int, seconds: float) -> dict[str, Any]:
         out["measured_rx_to_commit_s"] = _stat(lat["rx_to_commit_s"])
         out["measured_put_to_commit_s"] = _stat(lat["put_to_commit_s"])
         out["retries"], out["bit_exact"] = lat["retries"], lat["bit_exact"]
-        out["poh_s"] = measure_sustained(rig, holos, case.bits, 100_000, seconds)
+        out["offered_hz"] = 1.5 * out["model_poh_s"]
+        out["poh_s"] = measure_sustained(rig, holos, case.bits, 100_000, seconds,
+                                         out["offered_hz"])
         gw.stop()
         rig.start("gateway", "--set", f"bus.port={port}", "--set", "watchdog.enabled=false",
                   "--set", "sender.tx_window_s=0")
