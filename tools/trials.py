@@ -184,10 +184,7 @@ class System:
         self._launch("fpga_emulator", *bus)
         self._launch("gateway", *bus)
         self._launch("hologram")
-        sim_flags = ["--set", f"scenario={self.scenario}"]
-        for s_ in self.scenario_sets:
-            sim_flags += ["--scenario-set", s_]
-        self._launch("simulator", *sim_flags)
+        self.restart_simulator(self.scenario, self.scenario_sets)
         for cam in ("H", "V"):
             self._launch("camera", instance=cam)
         self._launch("locator")
@@ -214,6 +211,18 @@ class System:
             if time.monotonic() > deadline:
                 raise RuntimeError("the controller does not subscribe to its command key")
             time.sleep(0.02)
+
+    def restart_simulator(self, scenario: Path, scenario_sets: list[str] | None = None) -> None:
+        """Replace the simulator process by one running another scenario (the rest of the
+        system keeps running: cameras, locator, controller do not depend on the particle)."""
+        old = self.procs.pop("simulator", None)
+        if old is not None:
+            old.stop()
+        self.scenario, self.scenario_sets = scenario, list(scenario_sets or [])
+        sim_flags = ["--set", f"scenario={self.scenario}"]
+        for s_ in self.scenario_sets:
+            sim_flags += ["--scenario-set", s_]
+        self._launch("simulator", *sim_flags)
 
     @staticmethod
     def _decoder(cls: type, handler: Any) -> Any:

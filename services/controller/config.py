@@ -31,7 +31,7 @@ class ControllerConfig:
         "state_period_s": (0.05, 3600.0),
         "dependencies": r"^[A-Za-z0-9_\-]*(,[A-Za-z0-9_\-]+)*$",
         "replace_min_move_m": (0.0, 0.01),
-        "intercept_lead_s": (0.0, 5.0),
+        "intercept_lead_s": (-1.0, 5.0),
         "replan_fraction": (0.0, 10.0),
         "max_replans": (0, 1000),
         "leave_factor": (1.0, 10.0),

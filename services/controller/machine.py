@@ -18,6 +18,10 @@ States and transitions::
         back──► armed
     any state but idle ──disarm──► idle (array off)
 
+While confirming/holding an octahedral trap, the hold servo (``servo_target``) re-centres
+the trap on the particle when it drifts; a zone exit counts only beyond ``leave_factor`` ×
+the zone radius (hysteresis); a held particle that is merely unseen keeps its trap.
+
 The operator's material picks the trap: positive contrast (PS) → "octahedron", negative
 (PDMS) → "focus" (paper, Section III). Every trap position is clamped into
 ``rig.workspace`` and the clamp is reported. Commands that make no sense in the current
@@ -62,12 +66,6 @@ class Output:
     states: list[m.ControllerState] = field(default_factory=list)
     refused: str = ""
     notes: list[str] = field(default_factory=list)
-
-    def extend(self, other: Output) -> None:
-        self.traps += other.traps
-        self.states += other.states
-        self.notes += other.notes
-        self.refused = self.refused or other.refused
 
 
 @dataclass(frozen=True)

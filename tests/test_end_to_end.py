@@ -1,0 +1,60 @@
+"""End to end: the whole process set (router, CAN server, FPGA emulator, gateway, hologram,
+simulator, cameras H and V, locator, timing, controller) traps and holds a falling PS
+particle (octahedral trap) and a falling PDMS particle (focus), driven by the trial runner's
+code (``tools/trials.py``). Truth comes from the simulator's SimTruth key.
+
+A drop that is not held is retried (at most three drops per material): the paper itself
+reports a success rate above 80 %, so one drop alone would make a flaky test. What must hold
+for the drop that was trapped is checked against the contracts: the trap kind of the
+material, the particle inside the trapping zone of the applied trap, latencies measured
+through the real chain (controller stamp → commit)."""
+
+from __future__ import annotations
+
+import pytest
+
+from services.controller.config import TRAP_OF_MATERIAL, ControllerConfig
+from tests.harness import REPO, RigProcesses
+from tools.trials import System, material_of, run_trial
+
+pytestmark = pytest.mark.integration
+
+SCENARIOS = REPO / "deploy" / "scenarios"
+RIG = "e2e"
+HOLD_S = 2.0
+
+
+def trap_and_hold(system: System, scenario: str, first_seed: int) -> None:
+    contrast, label, diameter = material_of(SCENARIOS / scenario, RIG)
+    records = []
+    for k in range(3):
+        rec = run_trial(system, k + 1, first_seed + k, contrast, label, diameter, "",
+                        hold_s=HOLD_S, timeout_s=20.0)
+        records.append(rec)
+        if rec.trapped:
+            break
+    held = [r for r in records if r.trapped]
+    assert held, f"{label}: no drop held: {[r.outcome for r in records]}"
+    r = held[0]
+    kind = TRAP_OF_MATERIAL[contrast]
+    assert r.hold_time_s >= HOLD_S and r.time_to_trap_s is not None
+    assert r.deviation_m is not None
+    assert r.deviation_m < ControllerConfig().zone_radius_m(kind) * ControllerConfig().leave_factor
+    kinds = {t.kind for t in system.obs.traps.values()}
+    assert kinds <= {kind, "off"} and kind in kinds
+    assert r.t_trans_s is not None and 0.0 < r.t_trans_s < 1.0
+    assert r.frame_to_field_s is not None and r.frame_to_field_s > 0.0
+
+
+def test_ps_and_pdms_drops_are_trapped_and_held() -> None:
+    with RigProcesses(rig_name=RIG) as rig:
+        system = System(rig, SCENARIOS / "ps400.toml", [])
+        try:
+            system.start()
+            trap_and_hold(system, "ps400.toml", first_seed=11)
+            with system.obs.lock:
+                system.obs.traps.clear()
+            system.restart_simulator(SCENARIOS / "pdms700.toml")
+            trap_and_hold(system, "pdms700.toml", first_seed=21)
+        finally:
+            system.stop()
