@@ -305,23 +305,33 @@ class Service:
     def teardown(self) -> None:
         """Release service resources (called before the session closes). Override."""
 
+    def stop(self) -> None:
+        """Ask :meth:`run` to return (thread-safe)."""
+        self.stop_event.set()
+
     def _on_signal(self, signum: int, _frame: Any) -> None:
         self.log.info("signal %d: shutting down", signum)
         self.stop_event.set()
 
-    def run(self) -> int:
-        """Open the session, declare token and queryables, run until SIGTERM/SIGINT."""
-        signal.signal(signal.SIGTERM, self._on_signal)
-        signal.signal(signal.SIGINT, self._on_signal)
+    def run(self, install_signals: bool = True) -> int:
+        """Open the session, declare token and queryables, run until SIGTERM/SIGINT (or until
+        :meth:`stop` when embedded in another program's thread with
+        ``install_signals=False``)."""
+        if install_signals:
+            signal.signal(signal.SIGTERM, self._on_signal)
+            signal.signal(signal.SIGINT, self._on_signal)
         self.session = open_session(
             self.args.zenoh, mode=self.ZENOH_MODE, connect=self.args.connect,
             listen=self.args.listen,
         )
+        # Replies carry this process's own key (not the query's wildcard), so a query over
+        # every process (keys.all_status()) gets one distinct reply from each.
         status_key = self.keys.status(self.NAME, self.instance)
-        self.queryable(status_key, lambda q: self.reply(q, self.status()))
+        clock_key = self.keys.clock(self.NAME, self.instance)
+        self.queryable(status_key, lambda q: self.reply(q, self.status(), key=status_key))
         self.queryable(
-            self.keys.clock(self.NAME, self.instance),
-            lambda q: self.reply(q, m.ClockReply(host=m.HOST, t_ns=time.time_ns())),
+            clock_key,
+            lambda q: self.reply(q, m.ClockReply(host=m.HOST, t_ns=time.time_ns()), key=clock_key),
         )
         self.setup()
         token = self.session.liveliness().declare_token(self.keys.alive(self.NAME, self.instance))

@@ -32,6 +32,12 @@ def test_timing_service_end_to_end() -> None:
         st = rig.status("timing")
         assert st.state == "running" and st.service == "timing" and st.version
 
+        # One query over every process's status gets one reply from each (own reply keys).
+        replies = [r.ok for r in rig.session.get(k.all_status(), timeout=5.0) if r.ok]
+        services = {m.decode(r.payload.to_bytes(), r.encoding, m.Status).service for r in replies}
+        assert {"router", "timing"} <= services
+        assert {str(r.key_expr) for r in replies} >= {k.status("router"), k.status("timing")}
+
         # No samples yet: the configured defaults (paper: 60 ms, 90 ms), and it says so.
         est = _estimate(estimates, lambda e: True)
         assert est.defaults_used and est.t_dip.source == "default"
