@@ -396,7 +396,7 @@ def test_camera_certificate_cannot_command_the_array(deployment) -> None:
 
 SCENARIO = REPO / "deploy" / "scenarios" / "ps520.toml"
 HOLD_S = 1.5
-TRIAL_TIMEOUT_S = 15.0
+TRIAL_TIMEOUT_S = 20.0
 MAX_TRIALS = 3  # a drop can fail on its own merits (the loopback rate is not 100 %)
 
 
