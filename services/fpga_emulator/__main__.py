@@ -54,6 +54,9 @@ class FpgaEmulator(Service):
 
     def __init__(self, argv: list[str] | None = None) -> None:
         super().__init__(argv)
+        # The CAN thread reacts to single frames: hand the GIL over within 0.5 ms rather
+        # than CPython's default 5 ms, or a Zenoh callback can hold it up for a whole slice.
+        sys.setswitchinterval(5e-4)
         try:  # refuse a bad tiling or fault list before anything starts
             FaultInjector(self.cfg.faults, p.Tiling.from_rig(self.rig).n_boards)
         except ValueError as exc:

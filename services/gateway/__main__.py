@@ -75,6 +75,9 @@ class Gateway(Service):
 
     def __init__(self, argv: list[str] | None = None) -> None:
         super().__init__(argv)
+        # The CAN thread reacts to single frames: hand the GIL over within 0.5 ms rather
+        # than CPython's default 5 ms, or a Zenoh callback can hold it up for a whole slice.
+        sys.setswitchinterval(5e-4)
         try:  # refuse a tiling the protocol cannot address before anything starts
             p.Layout(p.Tiling.from_rig(self.rig), p.MAX_BITS, self.rig.can.fd)
         except ValueError as exc:
