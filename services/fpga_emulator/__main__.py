@@ -126,6 +126,10 @@ class FpgaEmulator(Service):
                 self.error(f"CAN bus failed: {exc}", counter="bus_errors")
                 self.link.close()
                 self.link = None
+            except Exception as exc:  # keep emulating: count, log, go on
+                self.log.exception("emulator loop failed")
+                self.error(f"emulator loop failed: {type(exc).__name__}: {exc}",
+                           counter="loop_errors")
 
     @staticmethod
     def arrival(stamp_s: float, now_mono: float) -> float:

@@ -180,10 +180,14 @@ class Gateway(Service):
             ok, item = self.slot.take(timeout=0.2)
             if not ok:
                 continue
-            if item is _OFF:
-                self.switch_off()
-            else:
-                self.send(*item)
+            try:
+                if item is _OFF:
+                    self.switch_off()
+                else:
+                    self.send(*item)
+            except Exception as exc:  # keep serving: a bug must not stop the gateway
+                self.log.exception("sending failed")
+                self.error(f"sending failed: {type(exc).__name__}: {exc}", counter="worker_errors")
 
     def _superseded_check(self) -> Callable[[], bool]:
         with self._arrival_lock:
