@@ -188,6 +188,23 @@ def test_watchdog_switches_the_array_off(can_rig: CanRig) -> None:
     assert rig.status("gateway").counters["watchdog_trips"] >= 1
 
 
+def test_watchdog_hold_keeps_the_array_on(can_rig: CanRig) -> None:
+    rig = can_rig.rig
+    [p for p in rig.procs if p.name.startswith("gateway")][-1].stop()
+    rig.start("gateway", "--set", f"bus.port={can_rig.port}", "--set", "watchdog.timeout_s=0.5",
+              "--set", "watchdog.action=hold")
+    can_rig.drain()
+    applied, state = can_rig.send(hologram(400, np.full((50, 50), 3, np.uint16)))
+    assert applied.ok and state.enabled
+    wait_for(lambda: rig.status("gateway").counters.get("watchdog_trips", 0) >= 1, timeout=20,
+             what="a watchdog trip")
+    status = rig.status("gateway")
+    assert "holding the last hologram" in status.last_error
+    assert status.details["watchdog"]["tripped"]
+    time.sleep(0.3)
+    assert not any(not s.enabled for s in can_rig.array.queue)  # no switch-off was sent
+
+
 def test_services_exit_cleanly_on_sigterm(can_rig: CanRig) -> None:
     rig = can_rig.rig
     for name in ("gateway", "fpga_emulator"):
