@@ -69,6 +69,9 @@ def test_locator_process_tracks_a_known_trajectory() -> None:
         assert st.details["model"] == "projective"
         pub_h = rig.wait_subscribers(keys.topic("camera", Topic.DETECTION, "H"))
         pub_v = rig.wait_subscribers(keys.topic("camera", Topic.DETECTION, "V"))
+        # MatchingStatus is always truthy: wait on its ``matching`` flag itself.
+        wait_for(lambda: pub_h.matching_status.matching and pub_v.matching_status.matching,
+                 10.0, "the locator's detection subscription")
         n = 20
         for k in range(n):
             uv = true_uv(P0 + V0 * k * DT)

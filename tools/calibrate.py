@@ -643,10 +643,16 @@ def _publish_once(rig: RigConfig, cal: CalibrationFile, connect: list[str] | Non
 
     session = open_session(connect=connect, listen=["tcp/127.0.0.1:0"])
     try:
+        pub = session.declare_publisher(Keys(rig.name).topic("calibration", Topic.CALIBRATION))
+        # A fresh session learns the subscribers from the router after a moment: a put before
+        # that reaches nobody. Wait for a match (none within 3 s: nobody is listening).
+        deadline = time.monotonic() + 3.0
+        while not pub.matching_status.matching and time.monotonic() < deadline:
+            time.sleep(0.02)
         payload, enc = m.encode(to_message(cal))
-        session.put(Keys(rig.name).topic("calibration", Topic.CALIBRATION), payload,
-                    encoding=enc)
+        pub.put(payload, encoding=enc)
         time.sleep(0.2)  # let the put leave before the session closes
+        pub.undeclare()
     finally:
         session.close()
 
