@@ -13,8 +13,9 @@ import numpy as np
 import pytest
 
 from common import messages as m
+from common.acoustics.field import pressure
 from common.acoustics.geometry import ArrayGeometry
-from common.acoustics.quantise import quantise
+from common.acoustics.quantise import dequantise, quantise
 from common.acoustics.traps import synthesize
 from common.keys import Topic
 from common.rig import load_rig
@@ -120,13 +121,17 @@ def test_simulator_service_end_to_end() -> None:
         with pytest.raises(SimulatorError, match="'seed'"):
             sim._get("reset", {"seed": "many"}, m.SimTruth)
 
-        # hydrophone: moves and reads (or says which message it still lacks)
-        if hasattr(m, "HydrophoneReading"):
-            r = sim.hydrophone([0.025, 0.025, 0.040])
-            assert r.pressure_pa > 0
-        else:
-            with pytest.raises(SimulatorError, match="HydrophoneReading"):
-                sim.hydrophone([0.025, 0.025, 0.040])
+        # hydrophone: installs, moves and reads the focus (the stage is slightly misaligned,
+        # so near the focus, not at its peak); far to the side it reads much less; removable
+        focal = abs(pressure(geom, dequantise(levels.ravel(), 8), FOCUS[None],
+                             geom.source_pa_m)[0])
+        r = sim.hydrophone(FOCUS)
+        assert r.installed and np.allclose(r.stage_m, FOCUS)
+        assert 0.2 * focal < r.pressure_pa < 1.1 * focal
+        assert sim.hydrophone(FOCUS + np.array([0.004, 0.0, 0.0])).pressure_pa < 0.5 * r.pressure_pa
+        assert not sim.hydrophone(remove=True).installed
+        with pytest.raises(SimulatorError, match="'stage_m'"):
+            sim.hydrophone([0.025, 0.025, 0.3])
 
         # reset: new episode, no particle
         t = sim.reset(seed=5)

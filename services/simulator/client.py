@@ -63,16 +63,13 @@ class SimulatorClient:
         """The present ground truth."""
         return self._get(Topic.TRUTH, {}, m.SimTruth)
 
-    def hydrophone(self, stage_m: Sequence[float] | None = None, remove: bool = False) -> Any:
+    def hydrophone(
+        self, stage_m: Sequence[float] | None = None, remove: bool = False
+    ) -> m.HydrophoneReading:
         """Move the stage (stage coordinates, m) and read; ``remove`` takes the needle out."""
         params: dict[str, str] = {}
         if stage_m is not None:
             params.update({n: repr(float(v)) for n, v in zip("xyz", stage_m, strict=True)})
         if remove:
             params["remove"] = "1"
-        expected = getattr(m, "HydrophoneReading", None)
-        if expected is None:
-            raise SimulatorError(
-                "hydrophone: common.messages has no HydrophoneReading message yet"
-            )
-        return self._get(TOPIC_HYDROPHONE, params, expected)
+        return self._get(TOPIC_HYDROPHONE, params, m.HydrophoneReading)

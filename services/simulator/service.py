@@ -185,7 +185,6 @@ class SimulatorService(Service):
         # CPU time of the working thread (what the work needs, whatever the machine's load)
         self.step_cpu_s = RunningStat()
         self.frame_cpu_s = RunningStat()
-        self.hydrophone_msg = getattr(m, "HydrophoneReading", None)
         self.render_slot = LatestSlot(on_drop=lambda: self.count("frames_late", 2))
         self._slots.append(self.render_slot)  # closed by the runtime on shutdown
 
@@ -270,23 +269,19 @@ class SimulatorService(Service):
         self._answer(query, action)
 
     def on_hydrophone(self, query: zenoh.Query) -> None:
-        def action() -> Any:
-            if self.hydrophone_msg is None:
-                raise QueryError(
-                    "hydrophone: common.messages has no HydrophoneReading message yet"
-                )
+        def action() -> m.HydrophoneReading:
             p = query_params(query, ("x", "y", "z", "remove"))
             stage = float_params(p, ("x", "y", "z"))
             with self.world_lock:
                 h = self.twin.hydrophone
                 if p.get("remove", "0") not in ("0", "false"):
                     h.installed = False
-                    return self.hydrophone_msg(
+                    return m.HydrophoneReading(
                         stage_m=h.stage_m.copy(), pressure_pa=0.0, installed=False,
                         t_ns=time.time_ns(),
                     )
                 reading = self.twin.hydrophone_read(stage)
-                return self.hydrophone_msg(
+                return m.HydrophoneReading(
                     stage_m=h.stage_m.copy(), pressure_pa=float(reading), installed=True,
                     t_ns=time.time_ns(),
                 )
