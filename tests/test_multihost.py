@@ -461,27 +461,42 @@ def wait_events(events: queue.Queue, wanted: set[tuple[str, str, str]], timeout:
 
 
 def test_camera_link_cut_and_restored(deployment, loop) -> None:
-    """The camera PC's cable out: the host sees both cameras' tokens go (within a lease) and
-    the controller leaves holding; cable back: the tokens return and a drop is trapped."""
+    """The camera PC's cable out during a drop: the host sees both cameras' tokens go and the
+    controller loses the particle (no particle state); cable back: the tokens return and a
+    drop is trapped again."""
     net, rig, _configs = deployment
-    events = rig.liveliness_events()
+    system = loop
+    trips_before = settled_status(rig, "gateway").counters.get("watchdog_trips", 0)
     states = rig.subscribe(rig.keys.topic("controller", Topic.STATE), m.ControllerState)
+    beats = raw_counter(rig, rig.keys.topic("controller", Topic.HEARTBEAT))
+    system.query_sim("reset", "seed=11")
+    system.command("arm", material=system.material[0])
+    system.query_sim("drop")
+    trapping = wait_for(lambda: _drain_until(states, "placing", "confirming", "holding"), 15.0,
+                        "a trap placed")
+    print(f"before the cut: controller {trapping.state}")
+    events = rig.liveliness_events()
     net.cut("camera")
     try:
         gone = wait_events(events, {("DELETE", "camera", "H"), ("DELETE", "camera", "V")},
                            timeout=CUT_NOTICED_S)
         print(f"camera link cut: tokens gone after {gone:.2f} s")
-        assert rig.alive() >= {("router", "main"), ("controller", "main"),
-                               ("gateway", "main")}
+        lost = wait_for(lambda: _drain_until(states, "lost", "acquiring", "failed"), 10.0,
+                        "the controller losing the particle")
+        print(f"controller: {lost.state}: {lost.reason}")
+        assert "no particle state" in lost.reason or lost.state == "acquiring", lost
+        # host <-> array traffic goes on: the controller's heartbeats keep coming
+        n0 = sum(beats.values())
+        time.sleep(1.0)
+        assert sum(beats.values()) - n0 >= 3, beats
     finally:
         net.restore("camera")
     back = wait_events(events, {("PUT", "camera", "H"), ("PUT", "camera", "V")}, timeout=20.0)
     print(f"camera link restored: tokens back after {back:.2f} s")
-    seen = []
-    with contextlib.suppress(queue.Empty):
-        while True:
-            seen.append(states.get_nowait().state)
-    records = trap_one(loop, seed=11)
+    # the gateway heard the controller all along: its watchdog did not trip
+    gw = settled_status(rig, "gateway")
+    assert gw.counters.get("watchdog_trips", 0) == trips_before, gw.counters
+    records = trap_one(system, seed=12)
     assert records[-1].trapped, [r.outcome for r in records]
 
 
@@ -493,7 +508,7 @@ def test_array_link_cut_trips_the_gateway_watchdog(deployment, loop) -> None:
     net, rig, _configs = deployment
     system = loop
     material = system.material[0]
-    trips_before = rig.status("gateway").counters.get("watchdog_trips", 0)
+    trips_before = settled_status(rig, "gateway").counters.get("watchdog_trips", 0)
     states = rig.subscribe(rig.keys.topic("controller", Topic.STATE), m.ControllerState)
     system.query_sim("reset", "seed=21")
     system.command("arm", material=material)
@@ -516,11 +531,24 @@ def test_array_link_cut_trips_the_gateway_watchdog(deployment, loop) -> None:
     print(f"array link restored: tokens back after {back:.2f} s")
     recovered = wait_for(lambda: _drain_until(states, "armed"), 15.0, "the controller armed")
     print(f"controller: {recovered.state}: {recovered.reason}")
-    gw = rig.status("gateway")
+    gw = settled_status(rig, "gateway")
     assert gw.counters.get("watchdog_trips", 0) > trips_before, gw.counters
     assert "holding the last hologram" in gw.last_error, gw.last_error
     records = trap_one(system, seed=31)
     assert records[-1].trapped, [r.outcome for r in records]
+
+
+def settled_status(rig: LoopbackRig, service: str, timeout: float = 20.0) -> m.Status:
+    """A process's status, asking again while queries time out: until the router has closed
+    the transport of a cut host, queries that could reach it wait for it (docs/deployment.md,
+    link loss), so right after a restore the first status query may time out."""
+    deadline = time.monotonic() + timeout
+    while True:
+        try:
+            return rig.status(service, timeout=3.0)
+        except TimeoutError:
+            if time.monotonic() > deadline:
+                raise
 
 
 def _drain_until(q: queue.Queue, *wanted: str) -> Any:
