@@ -437,6 +437,7 @@ class ReferencePoint:
     xyz_m: tuple[float, float, float]
     uv_px: tuple[float, float, float, float]
     held_out: bool = False
+    rejected: bool = False  # an outlier of the fit (see calibrate_from_points), not used
 
 
 @dataclass(frozen=True)
@@ -469,9 +470,10 @@ class CalibrationFile:
             f"calibration for rig '{self.rig}', {self.created_utc}, "
             f"default model {self.default_model}"
         ]
-        n_fit = sum(not p.held_out for p in self.points)
-        n_hold = sum(p.held_out for p in self.points)
-        lines.append(f"points: {n_fit} fitted, {n_hold} held out")
+        n_fit = sum(not p.held_out and not p.rejected for p in self.points)
+        n_hold = sum(p.held_out and not p.rejected for p in self.points)
+        n_rej = sum(p.rejected for p in self.points)
+        lines.append(f"points: {n_fit} fitted, {n_hold} held out, {n_rej} rejected as outliers")
         if self.jacobian is not None:
             lines.append("J (px/µm), rows uH vH uV vV:")
             for row in self.jacobian.jacobian_px_per_m * 1e-6:
@@ -506,7 +508,12 @@ class CalibrationFile:
             "default_model": self.default_model,
             "models": {},
             "points": [
-                {"xyz_m": list(p.xyz_m), "uv_px": list(p.uv_px), "held_out": p.held_out}
+                {
+                    "xyz_m": list(p.xyz_m),
+                    "uv_px": list(p.uv_px),
+                    "held_out": p.held_out,
+                    "rejected": p.rejected,
+                }
                 for p in self.points
             ],
             "residuals_px": self.residuals_px,
@@ -649,7 +656,10 @@ def calibration_from_dict(doc: Any, expected_rig: str | None = None) -> Calibrat
         xyz = _as_array(where + ".xyz_m", _field(p, "xyz_m", list, where + "."), (3,))
         uv = _as_array(where + ".uv_px", _field(p, "uv_px", list, where + "."), (4,))
         held = _field(p, "held_out", bool, where + ".")
-        points.append(ReferencePoint(tuple(xyz.tolist()), tuple(uv.tolist()), held))  # type: ignore[arg-type]
+        rejected = _field(p, "rejected", bool, where + ".") if "rejected" in p else False
+        points.append(
+            ReferencePoint(tuple(xyz.tolist()), tuple(uv.tolist()), held, rejected)  # type: ignore[arg-type]
+        )
     notes = doc.get("notes", "")
     if not isinstance(notes, str):
         raise CalibrationError(f"field 'notes' = {notes!r}: wrong type")
@@ -707,21 +717,47 @@ def calibrate_from_points(
     default_model: str = "projective",
     refine: bool = True,
     notes: str = "",
+    reject_px: float | None = None,
 ) -> CalibrationFile:
     """Fit both models on the points not held out; report fit residuals (px, reprojection)
-    and the localisation error (m) on the held-out points against their stage positions."""
+    and the localisation error (m) on the held-out points against their positions.
+
+    With ``reject_px``, outliers are removed one at a time: while the worst fitted point's
+    reprojection residual (of the projective model, J with fewer than 7 points) exceeds both
+    ``reject_px`` and 5 × the median residual, it is marked ``rejected`` and the models are
+    refitted (a needle tip mistaken or a scan gone astray must not bend the calibration).
+    A held-out point whose error exceeds the same bound is marked too."""
     if default_model not in MODEL_NAMES:
         raise CalibrationError(
             f"default_model = {default_model!r}: must be one of {', '.join(MODEL_NAMES)}"
         )
-    fit = [p for p in points if not p.held_out]
-    hold = [p for p in points if p.held_out]
-    xyz = np.array([p.xyz_m for p in fit], dtype=np.float64).reshape(-1, 3)
-    uv = np.array([p.uv_px for p in fit], dtype=np.float64).reshape(-1, 4)
-    jac = fit_jacobian(xyz, uv)
-    proj = fit_projective(xyz, uv, refine=refine) if len(fit) >= 6 else None
+    pts = list(points)
+    while True:
+        fit = [p for p in pts if not p.held_out and not p.rejected]
+        xyz = np.array([p.xyz_m for p in fit], dtype=np.float64).reshape(-1, 3)
+        uv = np.array([p.uv_px for p in fit], dtype=np.float64).reshape(-1, 4)
+        jac = fit_jacobian(xyz, uv)
+        proj = fit_projective(xyz, uv, refine=refine) if len(fit) >= 6 else None
+        if reject_px is None or len(fit) <= 7:
+            break
+        judge: CameraModel = proj if proj is not None else jac
+        r = np.linalg.norm(judge.project(xyz) - uv, axis=1)
+        worst = int(np.argmax(r))
+        if r[worst] <= max(reject_px, 5.0 * float(np.median(r))):
+            break
+        pts[pts.index(fit[worst])] = ReferencePoint(
+            fit[worst].xyz_m, fit[worst].uv_px, fit[worst].held_out, rejected=True
+        )
     if proj is None and default_model == "projective":
         raise CalibrationError(f"n = {len(fit)} fitted points: the projective model needs ≥ 6")
+    if reject_px is not None:
+        judge = proj if proj is not None else jac
+        for i, p in enumerate(pts):
+            if p.held_out and not p.rejected:
+                err = float(np.linalg.norm(judge.project(np.array(p.xyz_m)) - np.array(p.uv_px)))
+                if err > reject_px:
+                    pts[i] = ReferencePoint(p.xyz_m, p.uv_px, True, rejected=True)
+    hold = [p for p in pts if p.held_out and not p.rejected]
     residuals: dict[str, dict[str, float | int]] = {"jacobian": error_stats(jac.project(xyz) - uv)}
     holdout: dict[str, dict[str, float | int]] = {}
     models: list[CameraModel] = [jac] + ([proj] if proj is not None else [])
@@ -738,7 +774,7 @@ def calibrate_from_points(
         default_model=default_model,
         jacobian=jac,
         projective=proj,
-        points=tuple(points),
+        points=tuple(pts),
         residuals_px=residuals,
         holdout_m=holdout,
         notes=notes,
@@ -771,7 +807,7 @@ def to_message(cal: CalibrationFile) -> Any:
         projection_v=None if cal.projective is None else cal.projective.P_V.copy(),
         residual_rms_px=float(res.get("rms", 0.0)),
         holdout_rms_m=min(1.0, float(hold.get("rms", 0.0))),
-        n_points=sum(not p.held_out for p in cal.points),
+        n_points=sum(not p.held_out and not p.rejected for p in cal.points),
     )
 
 

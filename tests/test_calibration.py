@@ -289,3 +289,22 @@ def test_synthetic_calibration_run_localises_held_out_points() -> None:
     J = cal.jacobian.jacobian_px_per_m
     prior = np.array(RIG.calibration_prior.jacobian_px_per_m)
     assert np.max(np.abs(J - prior)) < 1500.0  # px/m: 0.0015 px/µm
+
+
+def test_an_outlier_point_is_rejected_and_marked() -> None:
+    """One reference point whose tip was found 3.7 mm off (a scan gone astray): with
+    reject_px it is marked rejected, the rest fit to < 1 px, the file keeps the mark."""
+    truth = perspective_rig()
+    xyz = reference_positions(RIG, 30)
+    uv = truth.project(xyz)
+    uv[7] += [11.0, -235.0, 24.0, 14.0]
+    pts = [ReferencePoint(tuple(p), tuple(u), held_out=i >= 24) for i, (p, u) in
+           enumerate(zip(xyz, uv))]
+    bent = calibrate_from_points(RIG, pts)
+    assert bent.residuals_px["projective"]["max"] > 50.0
+    cal = calibrate_from_points(RIG, pts, reject_px=5.0)
+    assert [i for i, p in enumerate(cal.points) if p.rejected] == [7]
+    assert cal.residuals_px["projective"]["max"] < 1e-3
+    assert "1 rejected" in cal.summary()
+    back = calibration_from_json(cal.to_json(), "sim")
+    assert back.points[7].rejected and not back.points[6].rejected

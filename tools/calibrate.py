@@ -450,6 +450,42 @@ class PointLog:
     reads: int
     uv_px: np.ndarray | None
     seconds: float
+    peak_pa: float = 0.0
+    shift_m: float = 0.0  # stage peak − scan start
+    scan_ok: bool = True
+
+
+MAX_STAGE_SHIFT_M = 2.0e-3  # stage misalignment + focal-peak shift stay well below this
+PEAK_FRACTION = 0.9  # the reading at the found peak vs the best reading of the scan
+
+
+def _scan_checked(
+    backend: CalibrationBackend, start: np.ndarray, scan: ScanConfig, frame: np.ndarray
+) -> tuple[np.ndarray, int, float, bool]:
+    """find_peak with two sanity checks, retried once from the best reading seen: the
+    peak must lie within ``MAX_STAGE_SHIFT_M`` of the start (the stage is nearly aligned) and
+    read at least ``PEAK_FRACTION`` of the best reading of the scan (a scan that ran up a
+    side lobe or met a dropout fails it). Returns (stage, readings, peak Pa, passed)."""
+    best = [0.0, start.copy()]
+
+    def read(q: np.ndarray) -> float:
+        p = backend.read(q)
+        if p > best[0]:
+            best[0], best[1] = p, q.copy()
+        return p
+
+    total = 0
+    s0 = start
+    for _ in range(2):
+        stage, n = find_peak(read, s0, scan, frame)
+        total += n
+        peak = read(stage)
+        total += 1
+        if (float(np.linalg.norm(stage - start)) <= MAX_STAGE_SHIFT_M
+                and peak >= PEAK_FRACTION * best[0]):
+            return stage, total, peak, True
+        s0 = best[1] if float(np.linalg.norm(best[1] - start)) <= MAX_STAGE_SHIFT_M else start
+    return stage, total, peak, False
 
 
 def run_calibration(
@@ -462,6 +498,7 @@ def run_calibration(
     default_model: str = "projective",
     stage_offset_m: np.ndarray | None = None,
     progress: Callable[[PointLog, int], None] | None = None,
+    reject_px: float | None = 5.0,
 ) -> tuple[CalibrationFile, list[PointLog]]:
     """The whole procedure (module docstring); returns the calibration and the point logs."""
     if reference not in ("peak", "focus"):
@@ -479,10 +516,11 @@ def run_calibration(
         t0 = time.monotonic()
         backend.focus(focus, trap_id=1000 + i)
         ref = predicted_peak(geom, focus) if reference == "peak" else focus.copy()
-        stage, reads = find_peak(backend.read, ref - offset, scan, beam_frame(geom, focus))
-        backend.read(stage)
-        uv = backend.tip_pixels()
-        log = PointLog(i, focus, ref, stage, reads, uv, time.monotonic() - t0)
+        start = ref - offset
+        stage, reads, peak_pa, ok = _scan_checked(backend, start, scan, beam_frame(geom, focus))
+        uv = backend.tip_pixels() if ok else None
+        log = PointLog(i, focus, ref, stage, reads, uv, time.monotonic() - t0, peak_pa,
+                       float(np.linalg.norm(stage - start)), ok)
         logs.append(log)
         if progress is not None:
             progress(log, total)
@@ -497,18 +535,24 @@ def run_calibration(
         )
     notes = (f"tools.calibrate: {n_fit} fitted, {len(points) - n_fit} held out, reference = "
              f"{reference}")
-    cal = calibrate_from_points(rig, points, default_model=default_model, notes=notes)
+    cal = calibrate_from_points(rig, points, default_model=default_model, notes=notes,
+                                reject_px=reject_px)
     return cal, logs
 
 
 def print_progress(log: PointLog, total: int) -> None:
     """One line per reference point."""
     f = log.focus_m * 1e3
-    tip = ("tip not found" if log.uv_px is None else
-           f"tip H ({log.uv_px[0]:7.1f}, {log.uv_px[1]:7.1f}) V ({log.uv_px[2]:7.1f}, "
-           f"{log.uv_px[3]:7.1f}) px")
+    if not log.scan_ok:
+        tip = "scan failed its checks: point dropped"
+    elif log.uv_px is None:
+        tip = "tip not found"
+    else:
+        tip = (f"tip H ({log.uv_px[0]:7.1f}, {log.uv_px[1]:7.1f}) V ({log.uv_px[2]:7.1f}, "
+               f"{log.uv_px[3]:7.1f}) px")
     print(f"[{log.index + 1:2d}/{total}] focus ({f[0]:5.1f}, {f[1]:5.1f}, {f[2]:5.1f}) mm: "
-          f"peak in {log.reads} reads, {tip}, {log.seconds:.2f} s", flush=True)
+          f"peak {log.peak_pa / 1e3:6.1f} kPa at {log.shift_m * 1e3:4.2f} mm from the start, "
+          f"{log.reads} reads, {tip}, {log.seconds:.2f} s", flush=True)
 
 
 # ---------------------------------------------------------------------------------------
@@ -576,6 +620,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="default model written in the file")
     p.add_argument("--out", default="calibration.json", help="calibration file to write")
     p.add_argument("--frames", type=int, default=2, help="frames averaged per tip detection")
+    p.add_argument("--reject-px", type=float, default=5.0,
+                   help="reprojection residual above which a point is an outlier (0: keep all)")
     p.add_argument("--timeout-s", type=float, default=5.0, help="per query / applied report")
     p.add_argument("--tip-noise-px", type=float, default=0.3, help="synthetic backend only")
     p.add_argument("--seed", type=int, default=1, help="synthetic backend only")
@@ -611,7 +657,8 @@ def main(argv: list[str] | None = None) -> int:
         return 1
     try:
         cal, logs = run_calibration(rig, backend, args.points, args.holdout, args.reference,
-                                    default_model=args.model, progress=print_progress)
+                                    default_model=args.model, progress=print_progress,
+                                    reject_px=args.reject_px if args.reject_px > 0 else None)
     except CalibrationError as exc:
         print(f"calibrate: {exc}", file=sys.stderr)
         return 1
