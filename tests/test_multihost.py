@@ -248,7 +248,7 @@ class NamespaceRig(LoopbackRig):
         Zenoh config (services only: the CAN server takes no --zenoh)."""
         service = name.split("-", 1)[0]
         role = ROLE_OF_SERVICE[service]
-        if service not in ("can_remote", "probe"):
+        if service != "can_remote":
             cfg = self.configs["host-router" if service == "router" else role]
             argv = [*argv, "--zenoh", str(cfg)]
         return super().spawn(name, self.net.wrap(role, argv), env)
@@ -317,7 +317,8 @@ def deployment() -> Iterator[tuple[Network, NamespaceRig, dict[str, Path]]]:
     tmp = Path(tempfile.mkdtemp(prefix="acoustrap-multihost-"))
     good, rogue = tmp / "certs", tmp / "rogue"
     make_certs(good, {"host": ADDRESS["host"], "camera": ADDRESS["camera"],
-                      "array": ADDRESS["array"], "operator": ADDRESS["host"]})
+                      "array": ADDRESS["array"], "operator": ADDRESS["host"],
+                      "intruder": ADDRESS["camera"]})  # the rig's CA, a role the policy lacks
     make_certs(rogue, {"camera": ADDRESS["camera"]})
     configs = {name: render_config(name, good, tmp)
                for name in ("host-router", "host", "camera", "array", "operator")}
@@ -326,6 +327,12 @@ def deployment() -> Iterator[tuple[Network, NamespaceRig, dict[str, Path]]]:
     configs["rogue-probe"] = render_config("camera", rogue, tmp, connect_timeout_ms=4000)
     configs["nocert-probe"] = render_config("camera", good, tmp, connect_timeout_ms=4000,
                                             drop_client_cert=True)
+    intruder = json.loads(configs["camera-probe"].read_text())
+    for field in ("connect_private_key", "connect_certificate"):
+        old = intruder["transport"]["link"]["tls"][field]
+        intruder["transport"]["link"]["tls"][field] = old.replace("/camera.", "/intruder.")
+    configs["intruder-probe"] = tmp / "intruder-probe.json"
+    configs["intruder-probe"].write_text(json.dumps(intruder))
     with Network() as net, NamespaceRig(net, configs) as rig:
         yield net, rig, configs
     shutil.rmtree(tmp, ignore_errors=True)
@@ -355,7 +362,7 @@ def test_shipped_configs_are_tls_only_without_multicast() -> None:
 def test_peer_without_valid_certificate_cannot_connect(deployment) -> None:
     """A client whose certificate comes from another CA, or that has none, gets no session
     with the router, and nothing it puts arrives; the camera's own certificate does connect."""
-    _net, rig, configs = deployment
+    net, rig, configs = deployment
     key = rig.keys.topic("camera", Topic.DETECTION, "H")
     seen = raw_counter(rig, key)
     for probe in ("rogue-probe", "nocert-probe"):
@@ -366,6 +373,27 @@ def test_peer_without_valid_certificate_cannot_connect(deployment) -> None:
     ok = rig.probe("camera", configs["camera-probe"], [key], rounds=10)
     assert len(ok["routers"]) == 1, ok
     wait_for(lambda: seen.get(key, 0) > 0, 5.0, "the valid camera's detection")
+    # the operator guide's link check: zenoh-cli with the machine's config sees the router
+    # (zenoh-cli is a test extra of pyproject.toml, installed beside this Python)
+    cli = shutil.which("zenoh", path=str(Path(sys.executable).parent))
+    assert cli is not None, "zenoh-cli not installed beside this Python"
+    res = subprocess.run(net.wrap("camera", [cli, "--config", str(configs["camera"]), "info"]),
+                         capture_output=True, text=True, timeout=30)
+    assert res.returncode == 0, res
+    routers = [ln for ln in res.stdout.splitlines() if ln.startswith("routers:")]
+    assert routers and routers[0] != "routers: []", res.stdout
+
+
+def test_certificate_of_an_unknown_role_gets_nothing_through(deployment) -> None:
+    """A certificate from the rig's CA whose CN no policy names (``intruder``) does connect
+    (TLS is fine), but default-deny refuses everything it says, detections included."""
+    _net, rig, configs = deployment
+    key = rig.keys.topic("camera", Topic.DETECTION, "H")
+    seen = raw_counter(rig, rig.keys.everything())
+    report = rig.probe("camera", configs["intruder-probe"], [key], rounds=10)
+    assert len(report["routers"]) == 1, report
+    time.sleep(0.5)
+    assert seen.get(key, 0) == 0, seen
 
 
 def test_camera_certificate_cannot_command_the_array(deployment) -> None:
