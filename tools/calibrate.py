@@ -79,6 +79,9 @@ class ScanConfig:
     fine_points_per_axis: int = 5  # local grid n × n × n
     fine_passes: int = 2  # local fits, each centred on the previous vertex
     fine_axial_shrink: float = 0.6  # axial half width × this per pass
+    # The peak must lie this close to the scan's start (stage misalignment plus the focal
+    # peak's shift stay well below it; --stage-offset-mm corrects a known large offset).
+    max_shift_m: float = 2.0e-3
 
 
 def _vertex(ds: np.ndarray, p: np.ndarray, fraction: float) -> float:
@@ -455,7 +458,6 @@ class PointLog:
     scan_ok: bool = True
 
 
-MAX_STAGE_SHIFT_M = 2.0e-3  # stage misalignment + focal-peak shift stay well below this
 PEAK_FRACTION = 0.9  # the reading at the found peak vs the best reading of the scan
 
 
@@ -463,7 +465,7 @@ def _scan_checked(
     backend: CalibrationBackend, start: np.ndarray, scan: ScanConfig, frame: np.ndarray
 ) -> tuple[np.ndarray, int, float, bool]:
     """find_peak with two sanity checks, retried once from the best reading seen: the
-    peak must lie within ``MAX_STAGE_SHIFT_M`` of the start (the stage is nearly aligned) and
+    peak must lie within ``scan.max_shift_m`` of the start (the stage is nearly aligned) and
     read at least ``PEAK_FRACTION`` of the best reading of the scan (a scan that ran up a
     side lobe or met a dropout fails it). Returns (stage, readings, peak Pa, passed)."""
     best = [0.0, start.copy()]
@@ -481,10 +483,10 @@ def _scan_checked(
         total += n
         peak = read(stage)
         total += 1
-        if (float(np.linalg.norm(stage - start)) <= MAX_STAGE_SHIFT_M
+        if (float(np.linalg.norm(stage - start)) <= scan.max_shift_m
                 and peak >= PEAK_FRACTION * best[0]):
             return stage, total, peak, True
-        s0 = best[1] if float(np.linalg.norm(best[1] - start)) <= MAX_STAGE_SHIFT_M else start
+        s0 = best[1] if float(np.linalg.norm(best[1] - start)) <= scan.max_shift_m else start
     return stage, total, peak, False
 
 
@@ -620,6 +622,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="default model written in the file")
     p.add_argument("--out", default="calibration.json", help="calibration file to write")
     p.add_argument("--frames", type=int, default=2, help="frames averaged per tip detection")
+    p.add_argument("--stage-offset-mm", default="0,0,0",
+                   help="known stage offset: stage = position in {C_T} − offset (x,y,z mm)")
     p.add_argument("--reject-px", type=float, default=5.0,
                    help="reprojection residual above which a point is an outlier (0: keep all)")
     p.add_argument("--timeout-s", type=float, default=5.0, help="per query / applied report")
@@ -641,6 +645,14 @@ def main(argv: list[str] | None = None) -> int:
             print(f"calibrate: --{name} = {getattr(args, name)}: too small", file=sys.stderr)
             return 2
     try:
+        offset = np.array([float(v) for v in args.stage_offset_mm.split(",")]) * 1e-3
+        if offset.shape != (3,) or not np.all(np.isfinite(offset)):
+            raise ValueError
+    except ValueError:
+        print(f"calibrate: --stage-offset-mm = {args.stage_offset_mm!r}: expected x,y,z in mm",
+              file=sys.stderr)
+        return 2
+    try:
         rig = load_rig(args.rig, args.rig_set)
     except ConfigError as exc:
         print(f"calibrate: configuration error: {exc}", file=sys.stderr)
@@ -657,7 +669,8 @@ def main(argv: list[str] | None = None) -> int:
         return 1
     try:
         cal, logs = run_calibration(rig, backend, args.points, args.holdout, args.reference,
-                                    default_model=args.model, progress=print_progress,
+                                    default_model=args.model, stage_offset_m=offset,
+                                    progress=print_progress,
                                     reject_px=args.reject_px if args.reject_px > 0 else None)
     except CalibrationError as exc:
         print(f"calibrate: {exc}", file=sys.stderr)
