@@ -216,7 +216,8 @@ class NamespaceRig(LoopbackRig):
     """:class:`tools.rigctl.LoopbackRig` whose processes run in the namespace of their role
     with that role's Zenoh config, the router on the host PC listening on TLS and on a Unix
     socket, and the test's own session on that socket. Everything else (logs, liveliness
-    waits, status queries, ending processes by PID) is the shared process manager's."""
+    waits, status queries, ``start``, ending processes by PID) is the shared process
+    manager's: every process goes through :meth:`spawn`."""
 
     def __init__(self, net: Network, configs: dict[str, Path], rig_name: str = "mh") -> None:
         super().__init__(rig_name=rig_name)
@@ -252,20 +253,6 @@ class NamespaceRig(LoopbackRig):
             cfg = self.configs["host-router" if service == "router" else role]
             argv = [*argv, "--zenoh", str(cfg)]
         return super().spawn(name, self.net.wrap(role, argv), env)
-
-    def start(self, service: str, *args: str, instance: str | None = None,
-              wait: bool = True, timeout: float = 30.0) -> Proc:
-        argv = [sys.executable, "-m", f"services.{service}", "--connect", self.endpoint,
-                *self._rig_flags(), *args]
-        if instance is not None:
-            argv += ["--instance", instance]
-        proc = self.spawn(f"{service}-{instance or 'main'}", argv)
-        if wait:
-            try:
-                self.wait_alive(service, instance, timeout=timeout, proc=proc)
-            except Exception as exc:
-                raise RuntimeError(f"{service} did not come up: {exc}\n{proc.log()}") from exc
-        return proc
 
     def start_can_server(self, channel: str = "acoustrap") -> tuple[Proc, str]:
         """python-can-remote's server on the array PC's loopback (``-H 127.0.0.1``)."""
