@@ -160,17 +160,20 @@ def bench_service(duration_s: float, cameras: bool, consumers: str) -> dict[str,
 
         sub = rig.session.declare_subscriber(k.topic("simulator", Topic.TRUTH), on_truth)
         sink_files: dict[str, Path] = {}
+        consumer_pids: list[int] = []
         if cameras and consumers == "camera":
             for cam in ("H", "V"):
-                rig.start("camera", "--camera", cam, "--config", "services/camera/camera.toml",
-                          instance=cam)
+                cp = rig.start("camera", "--camera", cam, "--config",
+                               "services/camera/camera.toml", instance=cam)
+                consumer_pids.append(cp.pid)
         elif cameras and consumers == "sink":
             for cam in ("H", "V"):
                 path = rig.tmp / f"sink-{cam}.json"
                 sink_files[cam] = path
-                rig.spawn(f"sink-{cam}", [sys.executable, "-m", "tools.bench_simulator",
-                                          "--sink", cam, "--connect", rig.endpoint,
-                                          "--out", str(path)])
+                sp = rig.spawn(f"sink-{cam}", [sys.executable, "-m", "tools.bench_simulator",
+                                               "--sink", cam, "--connect", rig.endpoint,
+                                               "--out", str(path)])
+                consumer_pids.append(sp.pid)
         proc = rig.start(
             "simulator",
             "--set", "scenario=deploy/scenarios/pdms700.toml",
@@ -188,11 +191,13 @@ def bench_service(duration_s: float, cameras: bool, consumers: str) -> dict[str,
         sim.drop(FOCUS + np.array([0.0, 0.0, 0.004]), np.zeros(3))
         st0 = rig.status("simulator")
         cpu0 = cpu_seconds(proc.pid)
+        ccpu0 = [cpu_seconds(pid) for pid in consumer_pids]
         t0 = time.monotonic()
         time.sleep(duration_s)
         st1 = rig.status("simulator")
         wall = time.monotonic() - t0
         cpu1 = cpu_seconds(proc.pid)
+        ccpu1 = [cpu_seconds(pid) for pid in consumer_pids]
         truth = sim.truth()
         sub.undeclare()
         d0, d1 = st0.details or {}, st1.details or {}
@@ -215,6 +220,10 @@ def bench_service(duration_s: float, cameras: bool, consumers: str) -> dict[str,
             "publish_ms_per_frame": d1.get("publish_ms_per_frame"),
             "particle_held_offset_m": (truth.position_m - FOCUS).tolist(),
             "load_average_1min_end": os.getloadavg()[0],
+            "consumers_cpu_per_s": [
+                None if a is None or b is None else (b - a) / wall
+                for a, b in zip(ccpu0, ccpu1, strict=True)
+            ],
             # CPU-seconds the simulator got per wall second (what the scheduler granted)
             "simulator_cpu_per_s": None if cpu0 is None or cpu1 is None else (cpu1 - cpu0) / wall,
             # CPU-seconds per second its work needs: steps/s × CPU per step + frames/s × CPU
@@ -298,7 +307,8 @@ def print_table(res: dict[str, Any]) -> None:
               f"load average {s['load_average_1min_start']:.1f}→{s['load_average_1min_end']:.1f}"
               f" on {s['cpu_count']} CPUs")
         print(f"    simulator CPU: needs {s['simulator_cpu_needed_per_s']:.2f} CPU-s/s, "
-              f"got {s['simulator_cpu_per_s']:.2f}")
+              f"got {s['simulator_cpu_per_s']:.2f}; consumers got "
+              f"{[round(c, 2) for c in s['consumers_cpu_per_s'] if c is not None]} CPU-s/s")
         if s["cameras"]:
             print(f"    frames published {s['frames_published']} of {s['frames_expected']} "
                   f"(lost by scenario {s['frames_dropped_scenario']}, late {s['frames_late']}); "
