@@ -36,6 +36,7 @@ from __future__ import annotations
 import math
 from collections.abc import Callable
 from dataclasses import dataclass
+from functools import cached_property, lru_cache
 
 import numpy as np
 
@@ -65,7 +66,7 @@ class Body:
     def diameter_m(self) -> float:
         return self.particle.diameter_m
 
-    @property
+    @cached_property
     def effective_mass_kg(self) -> float:
         """(ρ_p + C_m ρ_f) V: the particle's mass plus the added mass of the fluid."""
         rho_p = self.particle.material.density_kg_m3
@@ -73,10 +74,12 @@ class Body:
             self.particle.volume_m3
         )
 
-    @property
+    @cached_property
     def net_weight_n(self) -> np.ndarray:
-        """Gravity plus buoyancy, (ρ_p − ρ_f) V g, along −z (N, shape (3,))."""
-        return np.array([0.0, 0.0, -self.particle.net_weight_n(self.medium)])
+        """Gravity plus buoyancy, (ρ_p − ρ_f) V g, along −z (N, shape (3,); read-only)."""
+        w = np.array([0.0, 0.0, -self.particle.net_weight_n(self.medium)])
+        w.setflags(write=False)
+        return w
 
     def reynolds(self, relative_speed_m_s: float) -> float:
         """Re = ρ_f |v − u| d / μ."""
@@ -121,7 +124,8 @@ def step(
     else:
         force, u = environment(x, v)
     total = body.net_weight_n + force
-    rel = float(np.linalg.norm(v - u))
+    w = v - u
+    rel = math.sqrt(float(w @ w))
     beta = body.drag_coefficient_n_s_m(rel)
     m = body.effective_mass_kg
     v1 = (m * v + dt_s * (total + beta * u)) / (m + dt_s * beta)
@@ -129,11 +133,20 @@ def step(
     return _apply_walls(ParticleState(x1, v1), body.radius_m, tank)
 
 
+@lru_cache(maxsize=16)
+def _bounds(tank: TankConfig, radius_m: float) -> tuple[np.ndarray, np.ndarray]:
+    """Where the sphere's centre may be: the tank shrunk by the radius (m, read-only)."""
+    lo = np.asarray(tank.min_m, dtype=float) + radius_m
+    hi = np.asarray(tank.max_m, dtype=float) - radius_m
+    lo.setflags(write=False)
+    hi.setflags(write=False)
+    return lo, hi
+
+
 def _apply_walls(state: ParticleState, radius_m: float, tank: TankConfig) -> ParticleState:
     """Keep the sphere inside the tank; remove the velocity component into a touched wall."""
     x, v = state.position_m, state.velocity_m_s
-    lo = np.asarray(tank.min_m) + radius_m
-    hi = np.asarray(tank.max_m) - radius_m
+    lo, hi = _bounds(tank, radius_m)
     below = x < lo
     above = x > hi
     if below.any() or above.any():
