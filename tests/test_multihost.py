@@ -302,27 +302,29 @@ def deployment() -> Iterator[tuple[Network, NamespaceRig, dict[str, Path]]]:
     """Certificates (the rig's CA and a rogue one), rendered configs, the network and the
     router with the test's session; torn down whatever happens."""
     tmp = Path(tempfile.mkdtemp(prefix="acoustrap-multihost-"))
-    good, rogue = tmp / "certs", tmp / "rogue"
-    make_certs(good, {"host": ADDRESS["host"], "camera": ADDRESS["camera"],
-                      "array": ADDRESS["array"], "operator": ADDRESS["host"],
-                      "intruder": ADDRESS["camera"]})  # the rig's CA, a role the policy lacks
-    make_certs(rogue, {"camera": ADDRESS["camera"]})
-    configs = {name: render_config(name, good, tmp)
-               for name in ("host-router", "host", "camera", "array", "operator")}
-    configs["camera-probe"] = render_config("camera", good, tmp, connect_timeout_ms=4000)
-    configs["host-probe"] = render_config("host", good, tmp, connect_timeout_ms=4000)
-    configs["rogue-probe"] = render_config("camera", rogue, tmp, connect_timeout_ms=4000)
-    configs["nocert-probe"] = render_config("camera", good, tmp, connect_timeout_ms=4000,
-                                            drop_client_cert=True)
-    intruder = json.loads(configs["camera-probe"].read_text())
-    for field in ("connect_private_key", "connect_certificate"):
-        old = intruder["transport"]["link"]["tls"][field]
-        intruder["transport"]["link"]["tls"][field] = old.replace("/camera.", "/intruder.")
-    configs["intruder-probe"] = tmp / "intruder-probe.json"
-    configs["intruder-probe"].write_text(json.dumps(intruder))
-    with Network() as net, NamespaceRig(net, configs) as rig:
-        yield net, rig, configs
-    shutil.rmtree(tmp, ignore_errors=True)
+    try:
+        good, rogue = tmp / "certs", tmp / "rogue"
+        make_certs(good, {"host": ADDRESS["host"], "camera": ADDRESS["camera"],
+                          "array": ADDRESS["array"], "operator": ADDRESS["host"],
+                          "intruder": ADDRESS["camera"]})  # the rig's CA, a role the policy lacks
+        make_certs(rogue, {"camera": ADDRESS["camera"]})
+        configs = {name: render_config(name, good, tmp)
+                   for name in ("host-router", "host", "camera", "array", "operator")}
+        configs["camera-probe"] = render_config("camera", good, tmp, connect_timeout_ms=4000)
+        configs["host-probe"] = render_config("host", good, tmp, connect_timeout_ms=4000)
+        configs["rogue-probe"] = render_config("camera", rogue, tmp, connect_timeout_ms=4000)
+        configs["nocert-probe"] = render_config("camera", good, tmp, connect_timeout_ms=4000,
+                                                drop_client_cert=True)
+        intruder = json.loads(configs["camera-probe"].read_text())
+        for field in ("connect_private_key", "connect_certificate"):
+            old = intruder["transport"]["link"]["tls"][field]
+            intruder["transport"]["link"]["tls"][field] = old.replace("/camera.", "/intruder.")
+        configs["intruder-probe"] = tmp / "intruder-probe.json"
+        configs["intruder-probe"].write_text(json.dumps(intruder))
+        with Network() as net, NamespaceRig(net, configs) as rig:
+            yield net, rig, configs
+    finally:  # the private keys go, whatever happened
+        shutil.rmtree(tmp, ignore_errors=True)
 
 
 # ---------------------------------------------------------------------------------------
@@ -344,6 +346,25 @@ def test_shipped_configs_are_tls_only_without_multicast() -> None:
         else:
             assert data["mode"] == "client", path
             assert tls["connect_certificate"].endswith(f"/{path.stem}.pem"), path
+
+
+def test_make_certs_names_roles_and_refuses_bad_arguments(tmp_path: Path) -> None:
+    """CN = role, subjectAltName = the role's address, keys private; bad arguments named."""
+    make_certs(tmp_path, {"camera": "10.213.0.2", "array": "array-pc.lab"})
+    for role, san in (("camera", "IP Address:10.213.0.2"), ("array", "DNS:array-pc.lab")):
+        out = subprocess.run(["openssl", "x509", "-in", str(tmp_path / f"{role}.pem"), "-noout",
+                              "-subject", "-ext", "subjectAltName"],
+                             capture_output=True, text=True, check=True).stdout
+        assert f"CN = {role}" in out or f"CN={role}" in out, out
+        assert san in out, out
+        assert (tmp_path / f"{role}.key").stat().st_mode & 0o077 == 0
+        subprocess.run(["openssl", "verify", "-CAfile", str(tmp_path / "ca.pem"),
+                        str(tmp_path / f"{role}.pem")], check=True, capture_output=True)
+    for bad, word in (("camera", "'camera'"), ("cam/era=10.0.0.1", "'cam/era=10.0.0.1'"),
+                      ("camera=bad address", "'bad address'")):
+        res = subprocess.run(["bash", str(MULTIHOST / "make-certs.sh"), str(tmp_path / "x"),
+                              bad], capture_output=True, text=True)
+        assert res.returncode == 2 and word in res.stderr, (bad, res.stderr)
 
 
 def test_peer_without_valid_certificate_cannot_connect(deployment) -> None:
