@@ -24,6 +24,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import queue
 import statistics
 import time
@@ -241,13 +242,18 @@ def main(argv: list[str]) -> int:
     ap.add_argument("--case", action="append", help="only these cases (by name prefix)")
     args = ap.parse_args(argv)
     cases = [c for c in CASES if not args.case or any(c.name.startswith(x) for x in args.case)]
+    load_before = os.getloadavg()[0]
     rows = []
     for case in cases:
         print(f"measuring {case.name} ...", flush=True)
         rows.append(run_case(case, args.holograms, args.seconds))
+    load = (load_before, os.getloadavg()[0])
     print_table(rows)
+    print(f"load average before/after: {load[0]:.1f} / {load[1]:.1f} on {os.cpu_count()} cores "
+          "(other processes on the machine slow the measured columns, not the model)")
     if args.json:
         with open(args.json, "w", encoding="utf-8") as fh:
-            json.dump({"benchmark": "can", "cases": rows}, fh, indent=2)
+            json.dump({"benchmark": "can", "load_average": load, "cpus": os.cpu_count(),
+                       "cases": rows}, fh, indent=2)
         print(f"wrote {args.json}")
     return 0 if all(all(r["goals"].values()) for r in rows) else 1
