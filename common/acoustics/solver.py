@@ -64,7 +64,7 @@ def iterative_backpropagation(
     amplitudes: np.ndarray | None = None,
     nulls_m: np.ndarray | None = None,
     iterations: int = 30,
-    time_budget_s: float = 5e-3,
+    time_budget_s: float = 4e-3,
 ) -> tuple[np.ndarray, SolveInfo]:
     """Phases (N,) rad that put relative amplitudes ``amplitudes`` at ``foci_m`` (F, 3) m and
     (approximately) zero pressure at ``nulls_m`` (Z, 3) m, within ``iterations`` and

@@ -20,7 +20,8 @@ Kinds (``TRAP_KINDS``) and their parameters (all optional; unknown ones are refu
 - ``ib``: iterative backpropagation (:mod:`common.acoustics.solver`) for foci and nulls given
   as offsets from P (m). Params: ``foci_m`` (default: the six octahedron vertices of
   ``diameter_m``, default 2.4 mm), ``amplitudes``, ``nulls_m`` (default [[0, 0, 0]]),
-  ``iterations`` (20), ``time_budget_s`` (0.005).
+  ``iterations`` (20), ``time_budget_s`` (0.004: with set-up and the final evaluation the
+  call stays within the 5 ms goal).
 """
 
 from __future__ import annotations
@@ -255,7 +256,7 @@ def synthesize(
         or not 1 <= iterations <= 1000
     ):
         raise TrapError(f"trap 'ib': parameter 'iterations' = {iterations!r}: integer in [1, 1000]")
-    budget = _number(kind, "time_budget_s", prm.get("time_budget_s", 5e-3), 1e-5, 10.0)
+    budget = _number(kind, "time_budget_s", prm.get("time_budget_s", 4e-3), 1e-5, 10.0)
     if np.min((pos[None, :] + foci)[:, 2]) <= 0 or (
         nulls.shape[0] and np.min((pos[None, :] + nulls)[:, 2]) <= 0
     ):
