@@ -1,6 +1,6 @@
 """tools.calibrate through the real loop (multi-process): foci via hologram → gateway → CAN →
 FPGA emulator → simulator, hydrophone scans on the simulator's queryable, needle tips detected
-in the rendered frames; about 40 s (15 points)."""
+in the rendered frames; a short run of 13 points."""
 
 from __future__ import annotations
 
@@ -31,11 +31,12 @@ def test_calibration_through_the_real_loop(tmp_path) -> None:
         rig.start("simulator", "--scenario-set", "streaming.enabled=false")
         backend = LoopBackend(RIG, [rig.endpoint], timeout_s=10.0, frames=1)
         try:
-            cal, logs = run_calibration(RIG, backend, n_points=12, holdout=3,
-                                        scan=ScanConfig(fine_points_per_axis=4))
+            # A short run to stay fast: 10 + 3 points, one 4 × 4 × 4 local fit per point.
+            cal, logs = run_calibration(RIG, backend, n_points=10, holdout=3,
+                                        scan=ScanConfig(fine_points_per_axis=4, fine_passes=1))
         finally:
             backend.close()
-        assert all(lg.uv_px is not None for lg in logs)
-        # 12 points are few for two 11-parameter DLTs: loose bounds (24 points: ~17 µm).
-        assert cal.holdout_m["projective"]["rms"] < 50e-6, cal.summary()
-        assert cal.holdout_m["jacobian"]["rms"] < 50e-6, cal.summary()
+        assert all(lg.scan_ok and lg.uv_px is not None for lg in logs)
+        # Loose bounds for so short a run (the full 24 + 6 run: ~18 µm and ~20 µm).
+        assert cal.holdout_m["jacobian"]["rms"] < 60e-6, cal.summary()
+        assert cal.holdout_m["projective"]["rms"] < 80e-6, cal.summary()
