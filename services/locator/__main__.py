@@ -12,8 +12,9 @@ Inputs (all on the lead's runtime, ``common/runtime.py``):
 
 Outputs: ``locator/state`` (ParticleState) and ``locator/prediction`` (Prediction), each with
 the trigger's trace plus the locator's stamp. Status counters: pairs, single_H/single_V,
-outliers_pair, outliers_track, track_starts, misses, late, refused (bad messages),
-calibration_refused.
+outliers_pair, outliers_track, track_starts, misses, late, trigger_restarts, refused (bad
+messages), calibration_refused, no_calibration; details: calibration source and date, model,
+method, horizon, timing source, whether a track exists, the active trap.
 """
 
 from __future__ import annotations
