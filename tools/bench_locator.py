@@ -199,7 +199,11 @@ def main(argv: list[str]) -> int:
               f"{r['n']:6d} {r['ms_per_frame']:9.2f}")
     J = cal.model("jacobian").jacobian_px_per_m * 1e-6
     prior = np.array(rig.calibration_prior.jacobian_px_per_m) * 1e-6
-    print("\ncalibrated J (px/µm) beside the paper's Eq. 5:")
+    if "file: jacobian" in models:
+        J = models["file: jacobian"].jacobian_at(np.zeros(3)) * 1e-6
+        print(f"\nJ of {args.calibration} (px/µm) beside the paper's Eq. 5:")
+    else:
+        print("\ncalibrated J (px/µm, ideal points) beside the paper's Eq. 5:")
     for a, b in zip(J, prior):
         print("  " + " ".join(f"{v:+.4f}" for v in a) + "   |  " + " ".join(f"{v:+.4f}" for v in b))
     goals = {
