@@ -107,7 +107,7 @@ class Publisher:
     @property
     def matching(self) -> bool:
         """True when at least one subscriber matches (Zenoh matching status)."""
-        return bool(self._pub.matching_status)
+        return bool(self._pub.matching_status.matching)
 
     def undeclare(self) -> None:
         with contextlib.suppress(Exception):  # already closed with the session

@@ -119,7 +119,7 @@ def zenoh_latency(endpoint: str, mode: str, n: int) -> dict:
         s.declare_subscriber("bench/pong", lambda _sample: got.set())
         payload = os.urandom(PING_BYTES)
         deadline = time.monotonic() + 10
-        while not pub.matching_status and time.monotonic() < deadline:
+        while not pub.matching_status.matching and time.monotonic() < deadline:
             time.sleep(0.01)
         # warm up until the pongs flow (the subscriber path may take a moment to settle)
         while time.monotonic() < deadline:
@@ -153,7 +153,7 @@ def zenoh_throughput(endpoint: str, shm: bool, n: int) -> dict:
 
         pub = s.declare_publisher("bench/frame", congestion_control=zenoh.CongestionControl.BLOCK)
         deadline = time.monotonic() + 10
-        while not pub.matching_status and time.monotonic() < deadline:
+        while not pub.matching_status.matching and time.monotonic() < deadline:
             time.sleep(0.01)
         pool = ShmPool(16 * FRAME_BYTES) if shm else None
         frame = os.urandom(FRAME_BYTES)

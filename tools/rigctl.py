@@ -240,7 +240,7 @@ class LoopbackRig:
         pub = self.session.declare_publisher(key)
         self._keep(pub)
         deadline = time.monotonic() + timeout
-        while not pub.matching_status:
+        while not pub.matching_status.matching:
             if time.monotonic() > deadline:
                 raise TimeoutError(f"no subscriber matches {key} within {timeout} s")
             time.sleep(0.02)
