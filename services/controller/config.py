@@ -70,9 +70,10 @@ class ControllerConfig:
     # "paper" strategy: a new prediction re-places the trap only if it moved at least this (m)
     replace_min_move_m: float = 1.0e-4
     # "intercept" strategy: the particle should reach the trap this long after the field is
-    # up at the p90 of t_trans (s); re-plan when the predicted path misses the trap by more
-    # than replan_fraction × zone radius, at most max_replans times per placement.
-    intercept_lead_s: float = 0.1
+    # up at the p90 of t_trans (s; 0: the particle is at the centre when the field is up);
+    # re-plan when the predicted path misses the trap by more than replan_fraction × zone
+    # radius, at most max_replans times per placement.
+    intercept_lead_s: float = 0.0
     replan_fraction: float = 0.5
     max_replans: int = 3
     # Hold servo (octahedral traps, any strategy): while confirming/holding, move the trap so

@@ -9,13 +9,16 @@ the rig's workspace by :func:`clamp_to_workspace` and the clamp is reported.
   position, re-placed with every new prediction until the particle is inside the trapping
   zone. With the prediction made for the *median* latency, the field comes up late half of
   the time, and every re-placement restarts the CAN transfer (≈ 70-90 ms for one POH).
-- ``intercept``: one trap ahead of the particle on its predicted straight path, at the
-  point the particle reaches ``intercept_lead_s`` after the field is up with 90 %
-  probability (now + p90 of t_trans, from the TimingEstimate). The trap then stays put and
-  the particle falls into a field that is already there; it is re-planned only when the
-  predicted path misses it by more than ``replan_fraction`` × the zone radius, judged only
-  once the trap is applied. While that point is outside the workspace (a particle still above
-  it) no trap is placed: a clamped trap would sit off the path.
+- ``intercept``: one trap on the particle's predicted straight path, at the point the
+  particle reaches ``intercept_lead_s`` after the field is up with 90 % probability
+  (now + p90 of t_trans, from the TimingEstimate; the default lead 0 puts the particle at
+  the trap centre when the field is up, a little above it when the field comes earlier:
+  a positive lead makes a PS particle cross the octahedron's upper vertex, a high-pressure
+  point that pushes it aside, and lost 11 of 40 PS drops in trials against 0 of 40). The
+  trap then stays put (no re-sends that queue behind a CAN transfer); it is re-planned only
+  when the predicted path misses it by more than ``replan_fraction`` × the zone radius,
+  judged only once the trap is applied. While that point is outside the workspace (a
+  particle still above it) no trap is placed: a clamped trap would sit off the path.
 """
 
 from __future__ import annotations
