@@ -339,7 +339,7 @@ def load_config(cls: type, path: str | Path | None, overrides: list[str] | None 
     try:
         raw = tomllib.loads(p.read_text(encoding="utf-8"))
     except FileNotFoundError as exc:
-        raise ConfigError(f"{p}: rig file not found") from exc
+        raise ConfigError(f"{p}: file not found") from exc
     except tomllib.TOMLDecodeError as exc:
         raise ConfigError(f"{p}: not valid TOML: {exc}") from exc
     where = str(p)
