@@ -6,7 +6,8 @@ positions over ``rig.workspace`` (``--grid`` per axis, corners included), in the
 
 - holds: a stable equilibrium under gravity within 2 mm of the commanded position (it may lie
   off the trap's centre: e.g. PS beside a focus, PDMS in a lobe of a twin trap);
-- stiffness K_x, K_y, K_z = −∂F_a/∂x_a at the equilibrium under gravity (N/m);
+- stiffness K_x, K_y, K_z = −∂F_a/∂x_a at the commanded point (N/m; in the table) and at the
+  equilibrium under gravity (JSON ``stiffness_n_m``, only where the particle is held);
 - equilibrium offset from the commanded position (Newton on F_acoustic − W e_z = 0; where
   the particle is not held, the last iterate, shown as "-" in the table);
 - lift = peak upward acoustic force on the line below the commanded point / net weight;
@@ -38,6 +39,7 @@ from common.acoustics import (
     ArrayGeometry,
     Particle,
     pressure,
+    stiffness,
     synthesize,
 )
 from common.acoustics.trapmetrics import assess_hold
@@ -83,13 +85,15 @@ def evaluate(
     rows = []
     for part in PARTICLES:
         r = assess_hold(geom, phases, pos, part, rig.medium)
+        k_cmd = stiffness(geom, phases, pos[None, :], part, rig.medium)[0]
         rows.append(
             {
                 "kind": kind,
                 "particle": part.label,
                 "position_m": [float(v) for v in pos],
                 "holds": r.holds,
-                "stiffness_n_m": [float(v) for v in r.stiffness_n_m],
+                "stiffness_commanded_n_m": [float(v) for v in k_cmd],
+                "stiffness_n_m": [float(v) for v in r.stiffness_n_m] if r.holds else None,
                 "equilibrium_offset_m": [float(v) for v in r.offset_m],
                 "lift_ratio": r.lift_ratio,
                 "net_weight_n": part.net_weight_n(rig.medium),
@@ -263,7 +267,7 @@ def main(argv: list[str] | None = None) -> int:
     print(hdr)
     headline = [r for r in results if np.allclose(r["position_m"], centre)]
     for r in headline:
-        k = np.array(r["stiffness_n_m"]) * 1e3
+        k = np.array(r["stiffness_commanded_n_m"]) * 1e3
         off = np.array(r["equilibrium_offset_m"]) * 1e6
         where = f"{off[0]:7.0f},{off[1]:6.0f},{off[2]:7.0f}" if r["holds"] else f"{'-':>22s}"
         print(
@@ -277,14 +281,14 @@ def main(argv: list[str] | None = None) -> int:
     print(f"\nover {len(positions)} positions in the workspace:")
     print(
         f"{'trap':17s} {'particle':12s} {'holds':>9s} {'min lift/W':>10s} "
-        f"{'min K (mN/m)':>13s} {'max |offset| µm, held':>22s}"
+        f"{'min Kcmd mN/m':>13s} {'max |offset| µm, held':>22s}"
     )
     for kind in kinds:
         for part in PARTICLES:
             rs = [r for r in results if r["kind"] == kind and r["particle"] == part.label]
             n_hold = sum(r["holds"] for r in rs)
             min_lift = min(r["lift_ratio"] for r in rs)
-            min_k = min(min(r["stiffness_n_m"]) for r in rs)
+            min_k = min(min(r["stiffness_commanded_n_m"]) for r in rs)
             held = [float(np.linalg.norm(r["equilibrium_offset_m"])) for r in rs if r["holds"]]
             max_off = max(held) if held else float("nan")
             summary.append(
