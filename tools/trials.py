@@ -72,9 +72,12 @@ class TrialRecord:
     particle_position_m: list[float] | None
     trap_position_m: list[float] | None
     deviation_m: float | None
-    t_dip_s: float | None
+    t_dip_s: float | None  # the timing service's medians and p90 at the end of the trial
     t_trans_s: float | None
     frame_to_field_s: float | None
+    t_dip_p90_s: float | None
+    t_trans_p90_s: float | None
+    frame_to_field_p90_s: float | None
     trap_commands: int
     frames_dropped: int
     real_time_factor: float | None
@@ -287,6 +290,10 @@ def _median(stat: m.LatencyStat | None) -> float | None:
     return None if stat is None or stat.source != "measured" else stat.median_s
 
 
+def _p90(stat: m.LatencyStat | None) -> float | None:
+    return None if stat is None or stat.source != "measured" else stat.p90_s
+
+
 def run_trial(system: System, trial: int, seed: int, material: str, label: str,
               diameter_m: float, strategy: str, hold_s: float, timeout_s: float) -> TrialRecord:
     """One drop; see the module docstring."""
@@ -374,6 +381,9 @@ def run_trial(system: System, trial: int, seed: int, material: str, label: str,
         t_dip_s=_median(estimate.t_dip) if estimate else None,
         t_trans_s=_median(estimate.t_trans) if estimate else None,
         frame_to_field_s=_median(estimate.frame_to_field) if estimate else None,
+        t_dip_p90_s=_p90(estimate.t_dip) if estimate else None,
+        t_trans_p90_s=_p90(estimate.t_trans) if estimate else None,
+        frame_to_field_p90_s=_p90(estimate.frame_to_field) if estimate else None,
         trap_commands=n_traps,
         frames_dropped=max(0, system.drop_counters() - dropped_before),
         real_time_factor=float(np.mean(rtf)) if rtf else None,
@@ -398,14 +408,18 @@ def summarise(records: list[TrialRecord], estimate: m.TimingEstimate | None) -> 
     rtf = [r.real_time_factor for r in records if r.real_time_factor is not None]
 
     def lat(name: str) -> dict[str, Any]:
+        """median_s / p90_s: medians over the trials of the timing service's per-trial
+        median and p90 (its window is shorter than a run); window_*: its last window."""
         stat = getattr(estimate, name) if estimate is not None else None
-        per_trial = [v for r in records if (v := getattr(r, f"{name}_s")) is not None]
+        medians = [v for r in records if (v := getattr(r, f"{name}_s")) is not None]
+        p90s = [v for r in records if (v := getattr(r, f"{name}_p90_s")) is not None]
         return {
-            "median_s": stat.median_s if stat is not None else None,
-            "p90_s": stat.p90_s if stat is not None else None,
-            "count": stat.count if stat is not None else 0,
+            "median_s": _pct(medians, 50),
+            "p90_s": _pct(p90s, 50),
+            "window_median_s": stat.median_s if stat is not None else None,
+            "window_p90_s": stat.p90_s if stat is not None else None,
+            "window_count": stat.count if stat is not None else 0,
             "source": stat.source if stat is not None else "none",
-            "median_of_trials_s": _pct(per_trial, 50),
         }
 
     return {
@@ -454,10 +468,10 @@ def table(records: list[TrialRecord], summary: dict[str, Any]) -> str:
         f"success {s['trapped']}/{s['trials']} ({100 * s['success_rate']:.0f} %)   deviation "
         f"median {_num(s['deviation_median_m'], 1e3)} mm, p90 {_num(s['deviation_p90_m'], 1e3)} "
         f"mm   time to trap median {_num(s['time_to_trap_median_s'], 1, '.2f')} s",
-        "latency (median / p90 ms): "
+        "latency, median over trials of the per-trial median / p90 (ms): "
         + "   ".join(
             f"{name} {_num(s[name]['median_s'], 1e3, '.1f')} / {_num(s[name]['p90_s'], 1e3, '.1f')}"
-            f" ({s[name]['source']}, n={s[name]['count']})"
+            f" ({s[name]['source']})"
             for name in ("t_dip", "t_trans", "frame_to_field")
         ),
         f"real-time factor mean {_num(s['real_time_factor_mean'], 1, '.3f')} (min "

@@ -1,0 +1,61 @@
+"""The trial runner's pure parts: argument checks, the summary statistics, the table."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from common.rig import ConfigError
+from tests.harness import REPO
+from tools.trials import TrialRecord, build_parser, material_of, summarise, table, validate
+
+
+def record(trial: int, trapped: bool, dev: float | None, ttt: float | None) -> TrialRecord:
+    return TrialRecord(
+        trial=trial, seed=trial, material="positive", particle="PS 400 µm", diameter_m=4e-4,
+        strategy="intercept", trapped=trapped, outcome="held" if trapped else "timeout",
+        time_to_trap_s=ttt, hold_time_s=5.0 if trapped else 0.0, attempts=trial,
+        release_position_m=[0.025, 0.025, 0.053],
+        particle_position_m=[0.025, 0.025, 0.045] if trapped else None,
+        trap_position_m=[0.025, 0.025, 0.045 + dev] if trapped else None, deviation_m=dev,
+        t_dip_s=0.05 + 0.01 * trial, t_trans_s=0.09, frame_to_field_s=0.15,
+        t_dip_p90_s=0.1, t_trans_p90_s=0.12, frame_to_field_p90_s=0.2, trap_commands=2 * trial,
+        frames_dropped=trial, real_time_factor=1.0 - 0.01 * trial, duration_s=9.0,
+    )
+
+
+def test_summary_statistics():
+    devs = [3e-4, 1e-4, 2e-4, 5e-4]
+    recs = [record(i + 1, True, d, 2.0 + i) for i, d in enumerate(devs)]
+    recs.append(record(5, False, None, None))
+    s = summarise(recs, None)
+    assert s["trials"] == 5 and s["trapped"] == 4 and s["success_rate"] == pytest.approx(0.8)
+    assert s["deviation_median_m"] == pytest.approx(np.median(devs))  # 0.25 mm
+    assert s["deviation_p90_m"] == pytest.approx(np.percentile(devs, 90))
+    assert s["time_to_trap_median_s"] == pytest.approx(3.5)
+    assert s["frames_dropped"] == 1 + 2 + 3 + 4 + 5
+    assert s["real_time_factor_min"] == pytest.approx(0.95)
+    assert s["t_dip"]["median_s"] == pytest.approx(0.08)  # median of 0.06 … 0.10
+    assert s["t_trans"]["p90_s"] == pytest.approx(0.12)
+    text = table(recs, s)
+    assert "success 4/5 (80 %)" in text and "0.250 mm" in text
+    assert len(text.splitlines()) == 2 + len(recs) + 1 + 3  # head, rule, rows, rule, summary
+
+
+def test_bad_arguments_are_refused_with_the_flag():
+    p = build_parser()
+    good = ["--scenario", str(REPO / "deploy/scenarios/ps400.toml"), "--json", "x.json"]
+    assert validate(p.parse_args(good)).name == "ps400.toml"
+    with pytest.raises(ConfigError, match="--trials = 0"):
+        validate(p.parse_args([*good, "--trials", "0"]))
+    with pytest.raises(ConfigError, match="--timeout-s"):
+        validate(p.parse_args([*good, "--hold-s", "30", "--timeout-s", "10"]))
+    with pytest.raises(ConfigError, match=r"--scenario = 'nowhere\.toml'"):
+        validate(p.parse_args(["--scenario", "nowhere.toml", "--json", "x"]))
+
+
+@pytest.mark.parametrize("scenario,contrast", [("ps400.toml", "positive"),
+                                               ("pdms700.toml", "negative")])
+def test_the_scenario_particle_picks_the_contrast(scenario, contrast):
+    got, label, diameter = material_of(REPO / "deploy/scenarios" / scenario, "t")
+    assert got == contrast and diameter > 0 and label.split()[0] in ("PS", "PDMS")
