@@ -505,7 +505,9 @@ class TrapCommand:
     trap_id: int = f(Int(0, I64_MAX))
     kind: str = f(Str(choices=TRAP_KINDS))
     position_m: np.ndarray = f(POSITION)
-    params: dict = f(Map(Float(), max_len=64), {})
+    # trap parameters (numbers, strings, lists such as ib foci_m); the hologram service
+    # validates them per trap kind
+    params: dict = f(Map(Json(depth=3), max_len=64), {})
     trace: Trace | None = f(Opt(Nested(Trace)), None)
 
 

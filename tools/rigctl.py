@@ -132,7 +132,8 @@ class LoopbackRig:
         """Start any command with output to a log file in the test's temp dir."""
         log_path = self.tmp / f"{name}-{len(self.procs)}.log"
         log = open(log_path, "wb")  # noqa: SIM115 - closed with the process
-        full_env = {**os.environ, "PYTHONUNBUFFERED": "1", **(env or {})}
+        full_env = {"OPENBLAS_NUM_THREADS": "1", **os.environ, "PYTHONUNBUFFERED": "1",
+                    **(env or {})}
         popen = subprocess.Popen(argv, cwd=REPO, stdout=log, stderr=subprocess.STDOUT,
                                  env=full_env, stdin=subprocess.DEVNULL)
         log.close()

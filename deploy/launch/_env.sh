@@ -6,3 +6,5 @@ elif [ -x "$ACOUSTRAP_ROOT/.venv/bin/python" ]; then PY="$ACOUSTRAP_ROOT/.venv/b
 else PY=python3; fi
 cd "$ACOUSTRAP_ROOT" || exit 1
 export PYTHONUNBUFFERED=1
+# Threaded BLAS only slows the small products of this loop on a shared 2-core machine.
+export OPENBLAS_NUM_THREADS="${OPENBLAS_NUM_THREADS:-1}"
