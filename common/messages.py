@@ -441,8 +441,9 @@ class Detection:
     """The particle's image feature in one frame, or an explicit miss (found=False, u=v=None).
 
     (u, v) = (column, row), pixel centres at integers (ARCHITECTURE §2). ``roi`` is the search
-    region [u0, v0, u1, v1] (px, half-open). ``t_dip_ns`` is capture → publication on the camera
-    host's monotonic clock (§5)."""
+    region [u0, v0, u1, v1] (px, half-open). ``t_dip_ns`` is capture → publication (§5),
+    measured on the camera host against the trace's ``capture_ns`` (the capturing host's wall
+    clock: the simulator's, or a camera driver's timestamp mapped to this host's clock)."""
 
     camera: str = f(CAMERA)
     found: bool = f(Bool())
