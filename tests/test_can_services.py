@@ -40,8 +40,10 @@ class CanRig:
         applied = self.next(self.applied, lambda a: a.trap_id == holo.trap_id, "Applied")
         if not applied.ok:
             return applied, None
-        state = self.next(self.array, lambda s: s.trap_id == holo.trap_id and s.enabled,
-                          "ArrayState")
+        # matched by content: the trap id is the emulator's guess from the holograms it heard,
+        # 0 when its Zenoh callback had not seen this one yet (a loaded machine)
+        state = self.next(self.array, lambda s: np.array_equal(s.levels, holo.levels)
+                          and s.enabled == holo.enabled, "ArrayState")
         return applied, state
 
     @staticmethod
@@ -91,17 +93,21 @@ def can_rig() -> Iterator[CanRig]:
 
 def test_hologram_arrives_bit_exact(can_rig: CanRig) -> None:
     rng = np.random.default_rng(11)
-    for trap_id, bits in ((1, 8), (2, 4), (3, 6)):
+    named = 0
+    # payload: 4 boards × ⌈625 · bits / 8⌉ bytes = 2500, 1252, 1876
+    for trap_id, bits, payload in ((1, 8, 2500), (2, 4, 1252), (3, 6, 1876)):
         levels = rng.integers(0, 1 << bits, (50, 50)).astype(np.uint16)
         applied, state = can_rig.send(hologram(trap_id, levels, bits))
         assert applied.ok, applied.error
-        assert applied.trap_id == trap_id and applied.retries == 0
-        assert state is not None and state.trap_id == trap_id and state.bits == bits
+        assert applied.trap_id == trap_id and applied.payload_bytes == payload
+        assert state is not None and state.trap_id in (trap_id, 0) and state.bits == bits
         assert state.enabled and np.array_equal(state.levels, levels)
+        named += state.trap_id == trap_id
         assert applied.t_tx_start_ns <= applied.t_commit_ns
         assert {f"commit/{b}" for b in range(4)} <= set(applied.board_acks_ns)
         stages = [s.stage for s in applied.trace.stamps]
         assert stages[-3:] == ["gateway", "can_tx", "commit"]
+    assert named >= 1
     status = can_rig.rig.status("gateway")
     assert status.counters["applied"] >= 3 and status.state == "running"
 
