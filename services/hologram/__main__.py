@@ -16,7 +16,9 @@ from dataclasses import dataclass
 from typing import Any, ClassVar
 
 from common import messages as m
+from common.acoustics import MATERIALS
 from common.keys import Topic
+from common.rig import ConfigError
 from common.runtime import Service
 from services.hologram.core import CommandRefusedError, HologramBuilder
 
@@ -26,6 +28,9 @@ class HologramConfig:
     """Options of the hologram service."""
 
     bits: int = 0  # phase depth of the published levels; 0: the rig's array.phase_bits
+    # rest-position tables computed at start-up (commands with rest_material use them)
+    rest_kinds: tuple[str, str] = ("focus", "octahedron")
+    rest_materials: tuple[str, str] = ("PS", "PDMS")
 
     RULES: ClassVar[dict[str, tuple[float, float]]] = {"bits": (0, 16)}
 
@@ -38,6 +43,11 @@ class HologramService(Service):
 
     def setup(self) -> None:
         self.builder = HologramBuilder(self.rig, self.cfg.bits or None)
+        unknown = [x for x in self.cfg.rest_materials if x not in MATERIALS]
+        if unknown:
+            raise ConfigError(f"field 'rest_materials' = {unknown[0]!r}: not a known material")
+        self.builder.rest.prepare(self.cfg.rest_kinds,
+                                  tuple(MATERIALS[x] for x in self.cfg.rest_materials))
         self.last: dict[str, Any] = {}
         self.synth_ms_max = 0.0
         self.pub = self.publisher("hologram", Topic.PHASES)
@@ -61,6 +71,8 @@ class HologramService(Service):
             "position_m": [float(v) for v in cmd.position_m],
             "enabled": holo.enabled,
             "synth_ms": synth_ms,
+            "centre_m": None if self.builder.last_centre_m is None
+            else [float(v) for v in self.builder.last_centre_m],
         }
 
     def details(self) -> Any:

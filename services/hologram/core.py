@@ -7,6 +7,11 @@ numbers (``TrapCommand.params``), so non-numeric parameters arrive encoded as nu
 translated here: twin ``axis`` 0 → "x", 1 → "y"; vortex ``charge`` and ib ``iterations`` must
 be whole numbers. A refused command raises :class:`CommandRefusedError` with a message naming the
 field and the value; nothing is published for it.
+
+``rest_material`` ("PS" or "PDMS") asks for a trap placed so that a particle of that material
+*rests* at the commanded position under gravity (:mod:`common.acoustics.rest`): the trap's
+centre is shifted by the tabulated equilibrium offset. The hologram's ``position_m`` stays the
+commanded rest position.
 """
 
 from __future__ import annotations
@@ -17,7 +22,8 @@ from typing import Any
 import numpy as np
 
 from common import messages as m
-from common.acoustics import ArrayGeometry, TrapError, quantise, synthesize
+from common.acoustics import MATERIALS, ArrayGeometry, TrapError, quantise, synthesize
+from common.acoustics.rest import RestCompensator
 from common.rig import RigConfig
 
 STAGE = "hologram"  # the stamp this service adds to the trace (the timing service reads it)
@@ -60,6 +66,8 @@ class HologramBuilder:
         if not 1 <= self.bits <= 16:
             raise ValueError(f"bits = {bits!r}: must lie in [1, 16]")
         self.last_synth_s = 0.0
+        self.rest = RestCompensator(rig, self.geom)
+        self.last_centre_m: np.ndarray | None = None
 
     def check(self, cmd: m.TrapCommand) -> dict[str, Any]:
         """Refuse a command outside the workspace or with bad parameters; returns the params."""
@@ -77,7 +85,14 @@ class HologramBuilder:
                 f"{[round(v, 6) for v in pos.tolist()]} m: outside the workspace "
                 f"{list(lo)}..{list(hi)}"
             )
-        return params_from_message(cmd.kind, dict(cmd.params))
+        params = params_from_message(cmd.kind, dict(cmd.params))
+        rest = params.get("rest_material")
+        if rest is not None and rest not in MATERIALS:
+            raise CommandRefusedError(
+                f"trap {cmd.trap_id} '{cmd.kind}': parameter 'rest_material' = {rest!r}: "
+                f"must be one of {', '.join(MATERIALS)}"
+            )
+        return params
 
     def build(self, cmd: m.TrapCommand) -> m.Hologram:
         """The hologram for ``cmd`` (levels[iy, ix], ``bits`` deep); raises CommandRefusedError."""
@@ -87,8 +102,13 @@ class HologramBuilder:
             levels = np.zeros((self.geom.ny, self.geom.nx), dtype=np.uint16)
             enabled = False
         else:
+            centre = np.asarray(cmd.position_m, dtype=float)
+            rest = params.pop("rest_material", None)
+            if rest is not None:
+                centre = self.rest.centre_for_rest(cmd.kind, MATERIALS[rest], centre)
+            self.last_centre_m = centre
             try:
-                phases = synthesize(cmd.kind, self.geom, cmd.position_m, params)
+                phases = synthesize(cmd.kind, self.geom, centre, params)
             except TrapError as exc:
                 raise CommandRefusedError(f"trap {cmd.trap_id}: {exc}") from exc
             levels = self.geom.as_grid(quantise(phases, self.bits)).copy()

@@ -1,0 +1,60 @@
+"""Rest compensation: a trap placed so that the particle rests on the target under gravity."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from common import messages as m
+from common.acoustics import PDMS, PS, ArrayGeometry, Particle, synthesize
+from common.acoustics.rest import RestCompensator
+from common.acoustics.trapmetrics import equilibrium
+from common.rig import load_rig
+from services.hologram.core import CommandRefusedError, HologramBuilder
+
+RIG = load_rig()
+GEOM = ArrayGeometry.from_rig(RIG)
+
+
+@pytest.fixture(scope="module")
+def comp() -> RestCompensator:
+    return RestCompensator(RIG, GEOM)
+
+
+def test_offsets_have_the_sign_gravity_gives(comp: RestCompensator) -> None:
+    """PS (denser than water) in the octahedron hangs below the centre; the offset grows as
+    the trap weakens with depth. PDMS in a focus rests near the focal point (within λ/4)."""
+    depths, off = comp.table("octahedron", PS)
+    assert depths.size >= 5
+    assert np.all(off[:, 2] < 0)
+    assert np.all(np.abs(off[:, 2]) < RIG.wavelength_m)
+    _, off_f = comp.table("focus", PDMS)
+    assert np.all(np.abs(off_f[:, 2]) < RIG.wavelength_m / 4)
+
+
+@pytest.mark.parametrize("z_mm", [30.0, 37.5, 45.0])
+def test_compensated_octahedron_rests_ps_on_target(comp: RestCompensator, z_mm: float) -> None:
+    lo, hi = RIG.workspace.min_m, RIG.workspace.max_m
+    target = np.array([(lo[0] + hi[0]) / 2, (lo[1] + hi[1]) / 2, z_mm * 1e-3])
+    centre = comp.centre_for_rest("octahedron", PS, target)
+    phases = synthesize("octahedron", GEOM, centre, {})
+    for d in (400e-6, 520e-6):  # the offset does not depend on the diameter
+        eq, ok = equilibrium(GEOM, phases, target, Particle(PS, d), RIG.medium)
+        assert ok
+        assert np.linalg.norm(eq - target) < 25e-6
+    plain, ok = equilibrium(GEOM, synthesize("octahedron", GEOM, target, {}), target,
+                            Particle(PS, 400e-6), RIG.medium)
+    assert ok and np.linalg.norm(plain - target) > 150e-6  # without it: ~0.2-0.3 mm off
+
+
+def test_hologram_builder_uses_and_validates_rest_material() -> None:
+    b = HologramBuilder(RIG)
+    pos = np.array([0.023, 0.025, 0.0375])
+    cmd = m.TrapCommand(trap_id=1, kind="octahedron", position_m=pos,
+                        params={"rest_material": "PS"})
+    holo = b.build(cmd)
+    assert np.allclose(holo.position_m, pos)  # the hologram says where the particle rests
+    assert b.last_centre_m[2] > pos[2] + 150e-6  # the trap itself sits above it
+    with pytest.raises(CommandRefusedError, match="'rest_material' = 'gold'"):
+        b.build(m.TrapCommand(trap_id=2, kind="octahedron", position_m=pos,
+                              params={"rest_material": "gold"}))
