@@ -164,7 +164,7 @@ def bench_service(duration_s: float, cameras: bool, consumers: str) -> dict[str,
         if cameras and consumers == "camera":
             for cam in ("H", "V"):
                 cp = rig.start("camera", "--camera", cam, "--config",
-                               "services/camera/camera.toml", instance=cam)
+                               "deploy/config/camera.toml", instance=cam)
                 consumer_pids.append(cp.pid)
         elif cameras and consumers == "sink":
             for cam in ("H", "V"):

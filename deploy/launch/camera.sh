@@ -1,5 +1,5 @@
 #!/usr/bin/env bash
-# One camera service: camera.sh H|V [flags]; config in services/camera/camera.toml, flags
+# One camera service: camera.sh H|V [flags]; config in deploy/config/camera.toml, flags
 # pass through (e.g. camera.sh H --connect tcp/127.0.0.1:7448 --set mode=paper
 # --set source=files --set files.path=recordings/H).
 source "$(dirname "$0")/_env.sh"
@@ -8,4 +8,4 @@ case "$CAM" in
   H|V) shift ;;
   *) echo "usage: $0 H|V [service flags]" >&2; exit 2 ;;
 esac
-exec "$PY" -m services.camera --camera "$CAM" --config services/camera/camera.toml "$@"
+exec "$PY" -m services.camera --camera "$CAM" --config deploy/config/camera.toml "$@"

@@ -1,4 +1,4 @@
-"""The camera service's configuration (``services/camera/camera.toml``; every field can be
+"""The camera service's configuration (``deploy/config/camera.toml``; every field can be
 overridden with ``--set section.field=value``). SI units; px where named."""
 
 from __future__ import annotations
