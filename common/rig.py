@@ -200,6 +200,8 @@ def _check_value(
         if not math.isfinite(out):
             raise bad("must be finite")
     elif isinstance(default, str):
+        if isinstance(value, int | float) and not isinstance(value, bool):
+            value = str(value)  # a flag like --set faults.dead_boards=2 reads as a number
         if not isinstance(value, str):
             raise bad("expected a string")
         out = value

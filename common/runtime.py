@@ -76,6 +76,12 @@ class LatestSlot:
             item, self._item, self._has = self._item, None, False
             return True, item
 
+    @property
+    def pending(self) -> bool:
+        """True when an item waits to be taken."""
+        with self._cond:
+            return self._has
+
     def close(self) -> None:
         with self._cond:
             self._closed = True
@@ -247,8 +253,7 @@ class Service:
                 self.error(f"handler for {label} failed: {type(exc).__name__}: {exc}")
 
         if latest:
-            slot = LatestSlot(on_drop=lambda: self.count(f"dropped_stale.{label}"))
-            self._slots.append(slot)
+            slot = self.latest_slot(on_drop=lambda: self.count(f"dropped_stale.{label}"))
 
             def worker() -> None:
                 while not self.stop_event.is_set():
@@ -256,7 +261,7 @@ class Service:
                     if ok:
                         guarded(msg)
 
-            self._spawn(worker, f"latest-{label}")
+            self.spawn_thread(worker, f"latest-{label}")
 
             def on_sample(sample: zenoh.Sample) -> None:
                 msg = self.decode_sample(sample, expected)
@@ -270,6 +275,12 @@ class Service:
                     guarded(msg)
 
         self._entities.append(self.session.declare_subscriber(key, on_sample))
+
+    def latest_slot(self, on_drop: Callable[[], None] | None = None) -> LatestSlot:
+        """A :class:`LatestSlot` that the runtime closes at shutdown (waking its taker)."""
+        slot = LatestSlot(on_drop=on_drop)
+        self._slots.append(slot)
+        return slot
 
     def queryable(self, key: str, handler: Callable[[zenoh.Query], None]) -> None:
         """Declare a queryable; exceptions in ``handler`` are answered with an error reply."""
@@ -290,7 +301,9 @@ class Service:
         payload, encoding = m.encode(msg)
         query.reply(key or str(query.key_expr), payload, encoding=encoding)
 
-    def _spawn(self, target: Callable[[], None], name: str) -> None:
+    def spawn_thread(self, target: Callable[[], None], name: str) -> None:
+        """Run ``target`` on a daemon thread that :meth:`run` joins at shutdown (the target
+        should return once ``stop_event`` is set)."""
         t = threading.Thread(target=target, name=name, daemon=True)
         self._threads.append(t)
         t.start()

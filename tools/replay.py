@@ -237,7 +237,7 @@ class Replayer(Service):
             self.stop_event.set()
 
     def setup(self) -> None:
-        self._spawn(self._play, "replay")
+        self.spawn_thread(self._play, "replay")
 
     def details(self) -> Any:
         return {"file": self.args.file, "samples": self.stats.samples}

@@ -120,7 +120,7 @@ class CameraService(Service):
         self.det_pub = self.publisher("camera", Topic.DETECTION, self.camera)
         self.preview_pub = self.publisher("camera", Topic.PREVIEW, self.camera)
         self.source = self.make_source()
-        self._spawn(self.frame_loop, f"frames-{self.camera}")
+        self.spawn_thread(self.frame_loop, f"frames-{self.camera}")
 
     def teardown(self) -> None:
         if self.source is not None:

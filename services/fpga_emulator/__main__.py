@@ -75,7 +75,7 @@ class FpgaEmulator(Service):
         self.link: BusLink | None = self._connect()  # before liveliness: "alive" = on the bus
         self.last_state: dict[str, Any] = {}
         self.arrivals: dict[int, int] = {}
-        self._spawn(self.serve, "can-emulator")
+        self.spawn_thread(self.serve, "can-emulator")
 
     def on_hologram(self, holo: m.Hologram) -> None:
         """Remember which trap id had which levels (for ArrayState.trap_id)."""

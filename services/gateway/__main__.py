@@ -39,7 +39,7 @@ from common.can.transfer import Sender, SenderConfig, TransferResult
 from common.can.wiretime import BusTiming
 from common.keys import Topic
 from common.rig import ConfigError
-from common.runtime import LatestSlot, Service
+from common.runtime import Service
 
 
 @dataclass(frozen=True)
@@ -92,8 +92,7 @@ class Gateway(Service):
         self.link: BusLink | None = None
         self.sender: Sender | None = None
         self.applied_pub = self.publisher("gateway", Topic.APPLIED)
-        self.slot = LatestSlot(on_drop=lambda: self.count("dropped_stale.phases"))
-        self._slots.append(self.slot)
+        self.slot = self.latest_slot(on_drop=lambda: self.count("dropped_stale.phases"))
         self._arrivals = 0
         self._arrival_lock = threading.Lock()
         self.last_activity = time.monotonic()
@@ -105,7 +104,7 @@ class Gateway(Service):
         self.subscribe(self.keys.topic("hologram", Topic.PHASES), m.Hologram, self.on_hologram)
         self.subscribe(self.keys.topic("controller", Topic.HEARTBEAT), m.Heartbeat,
                        self.on_heartbeat)
-        self._spawn(self.worker, "can-sender")
+        self.spawn_thread(self.worker, "can-sender")
 
     # -- inputs -------------------------------------------------------------------------------
     def check_hologram(self, holo: m.Hologram) -> str | None:

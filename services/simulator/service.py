@@ -45,7 +45,7 @@ import zenoh
 
 from common import messages as m
 from common.keys import Topic
-from common.runtime import LatestSlot, Service
+from common.runtime import Service
 from services.simulator.cameras import CameraPair
 from services.simulator.scenario import load_scenario
 from services.simulator.twin import Twin, UnstableError
@@ -185,8 +185,8 @@ class SimulatorService(Service):
         # CPU time of the working thread (what the work needs, whatever the machine's load)
         self.step_cpu_s = RunningStat()
         self.frame_cpu_s = RunningStat()
-        self.render_slot = LatestSlot(on_drop=lambda: self.count("frames_late", 2))
-        self._slots.append(self.render_slot)  # closed by the runtime on shutdown
+        # closed by the runtime on shutdown
+        self.render_slot = self.latest_slot(on_drop=lambda: self.count("frames_late", 2))
 
         self.subscribe(self.keys.topic("fpga", Topic.ARRAY), m.ArrayState, self.on_array)
         k = self.keys
@@ -200,9 +200,9 @@ class SimulatorService(Service):
             "scenario %s: %s, dt %.3g s, cameras %s", self.scenario_path, self.twin.particle.label,
             self.twin.dt_s, "on" if cfg.cameras else "off",
         )
-        self._spawn(self.loop, "physics")
+        self.spawn_thread(self.loop, "physics")
         if self.camera_pair is not None:
-            self._spawn(self.render_loop, "render")
+            self.spawn_thread(self.render_loop, "render")
 
     # -- Zenoh handlers ----------------------------------------------------------------------
     def on_array(self, msg: m.ArrayState) -> None:
