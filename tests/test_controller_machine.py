@@ -419,6 +419,25 @@ def test_hold_servo_follows_a_drifting_particle():
     assert mc.details()["servo_moves"] == 2
 
 
+@pytest.mark.parametrize("material,rest", [("positive", "PS"), ("negative", "PDMS")])
+def test_rest_compensation_names_the_material_and_the_servo_expects_no_sag(material, rest):
+    mc = machine(rest_compensation=True, servo_deadband_m=1e-4, servo_gain=0.5)
+    cmd = confirming(mc, material)
+    assert cmd.params == {"rest_material": rest}
+    if material == "positive":  # a particle at the commanded point needs no servo move
+        assert mc.particle(pstate(5, cmd.position_m, (0, 0, 0)), now(5)).traps == []
+        p = cmd.position_m + vec(0, 0, -3e-4)  # the uncompensated sag is now an error
+        (move,) = mc.particle(pstate(6, p, (0, 0, 0)), now(6)).traps
+        np.testing.assert_allclose(move.position_m, cmd.position_m + 0.5 * (p - cmd.position_m))
+    off = mc.command(m.ControllerCommand(action="disarm"), now(7)).traps[0]
+    assert off.kind == "off" and off.params == {}
+
+
+def test_without_rest_compensation_no_params():
+    mc = machine(rest_compensation=False)
+    assert confirming(mc).params == {}
+
+
 def test_no_servo_for_a_focus():
     mc = machine(servo=True)
     cmd = confirming(mc, "negative")

@@ -39,6 +39,8 @@ class ControllerConfig:
         "servo_deadband_m": (0.0, 0.01),
         "servo_sag_m": (-0.01, 0.01),
         "servo_period_s": (0.0, 10.0),
+        "rest_material_positive": ("PS", "PDMS"),
+        "rest_material_negative": ("PS", "PDMS"),
     }
 
     strategy: str = "intercept"  # default placement strategy ("paper" or "intercept")
@@ -86,10 +88,29 @@ class ControllerConfig:
     servo_deadband_m: float = 2.5e-4
     servo_sag_m: float = -3.0e-4
     servo_period_s: float = 0.1
+    # Rest compensation (hologram service, common.acoustics.rest): trap commands carry
+    # params.rest_material so that the particle rests *on* the commanded point under gravity
+    # (the trap centre is shifted by the tabulated equilibrium offset); the servo then expects
+    # no sag. The operator gives the contrast only, so each contrast names its material.
+    rest_compensation: bool = False
+    rest_material_positive: str = "PS"
+    rest_material_negative: str = "PDMS"
 
     def zone_radius_m(self, kind: str) -> float:
         """The trapping zone radius of a trap kind (m)."""
         return self.zone_radius_focus_m if kind == "focus" else self.zone_radius_octahedron_m
+
+    def rest_material(self, material: str) -> str | None:
+        """The rest_material trap parameter for an operator contrast, or None when off."""
+        if not self.rest_compensation:
+            return None
+        if material == "positive":
+            return self.rest_material_positive
+        return self.rest_material_negative
+
+    def expected_sag_m(self) -> float:
+        """Where the servo expects the particle below the trap centre (0 when compensated)."""
+        return 0.0 if self.rest_compensation else self.servo_sag_m
 
     def dependency_list(self) -> tuple[str, ...]:
         """``dependencies`` as a tuple of service names."""

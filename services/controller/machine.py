@@ -188,9 +188,10 @@ class TrappingMachine:
                  out: Output) -> PlacedTrap:
         trap = PlacedTrap(self.next_trap_id, kind, np.asarray(position_m, dtype=float))
         self.next_trap_id += 1
+        rest = self.cfg.rest_material(self.material) if kind != "off" else None
         out.traps.append(m.TrapCommand(
-            trap_id=trap.trap_id, kind=kind, position_m=trap.position_m.copy(), params={},
-            trace=trace,
+            trap_id=trap.trap_id, kind=kind, position_m=trap.position_m.copy(),
+            params={} if rest is None else {"rest_material": rest}, trace=trace,
         ))
         self.commanded[trap.trap_id] = trap
         while len(self.commanded) > 64:

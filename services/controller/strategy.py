@@ -98,11 +98,12 @@ def servo_target(
     """The hold servo's next trap position (m), or None inside the dead band.
 
     The error is e = p − (T + s e_z): the particle p against the trap centre T shifted by the
-    expected gravity sag s (``servo_sag_m``, negative: below). Beyond ``servo_deadband_m`` the
+    expected gravity sag s (``servo_sag_m``, negative: below; 0 with rest compensation, where
+    T is the commanded rest point). Beyond ``servo_deadband_m`` the
     trap moves by ``servo_gain`` × e, so a particle drifting out of a weak well is followed
     and re-centred (a proportional loop; with the loop's ≈ 0.2 s latency a gain ≤ 0.5 at
     ≤ 10 moves/s stays well damped)."""
-    sag = np.array([0.0, 0.0, cfg.servo_sag_m])
+    sag = np.array([0.0, 0.0, cfg.expected_sag_m()])
     e = np.asarray(particle_m, float) - (np.asarray(trap_m, float) + sag)
     if float(np.linalg.norm(e)) <= cfg.servo_deadband_m:
         return None
