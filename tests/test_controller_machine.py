@@ -400,7 +400,7 @@ def test_zone_exit_has_hysteresis():
 
 def test_hold_servo_follows_a_drifting_particle():
     mc = machine(servo=True, servo_gain=0.5, servo_deadband_m=1e-4, servo_sag_m=-3e-4,
-                 servo_period_s=0.1)
+                 servo_period_s=0.1, rest_compensation=False)
     cmd = confirming(mc)
     trap = cmd.position_m
     # at the expected sag below the centre: inside the dead band, no move
@@ -421,7 +421,7 @@ def test_hold_servo_follows_a_drifting_particle():
 
 @pytest.mark.parametrize("material,rest", [("positive", "PS"), ("negative", "PDMS")])
 def test_rest_compensation_names_the_material_and_the_servo_expects_no_sag(material, rest):
-    mc = machine(rest_compensation=True, servo_deadband_m=1e-4, servo_gain=0.5)
+    mc = machine(rest_compensation=True, servo=True, servo_deadband_m=1e-4, servo_gain=0.5)
     cmd = confirming(mc, material)
     assert cmd.params == {"rest_material": rest}
     if material == "positive":  # a particle at the commanded point needs no servo move

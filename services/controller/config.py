@@ -83,7 +83,7 @@ class ControllerConfig:
     # (gravity sag; the Gor'kov equilibrium of the octahedron is 0.2-0.4 mm below it). The
     # move is servo_gain × the error beyond servo_deadband_m, at most every servo_period_s and
     # only once the previous move is applied. It counters slow lateral drift out of a weak well.
-    servo: bool = True
+    servo: bool = False  # off by default: with rest compensation it never lets a PS confirm
     servo_gain: float = 0.5
     servo_deadband_m: float = 2.5e-4
     servo_sag_m: float = -3.0e-4
@@ -92,7 +92,7 @@ class ControllerConfig:
     # params.rest_material so that the particle rests *on* the commanded point under gravity
     # (the trap centre is shifted by the tabulated equilibrium offset); the servo then expects
     # no sag. The operator gives the contrast only, so each contrast names its material.
-    rest_compensation: bool = False
+    rest_compensation: bool = True
     rest_material_positive: str = "PS"
     rest_material_negative: str = "PDMS"
 
