@@ -4,7 +4,8 @@ repeated automated trapping trials on the whole simulated rig (the paper's Table
 Starts the full multi-process system on loopback: router, python-can-remote CAN server,
 FPGA emulator, gateway, hologram, simulator (with the scenario), cameras H and V, locator,
 timing and controller, each through its launch script in ``deploy/launch/`` when there is one
-(``python -m services.<name>`` otherwise), with the process helpers of ``tests/harness.py``.
+(``python -m services.<name>`` otherwise), with the project's process manager
+(``tools/rigctl.py``).
 
 Then N drops in sequence. For each: the controller is disarmed, the simulator reset
 (``simulator/reset?seed=S+i``), the controller armed with the scenario's material (positive
@@ -43,7 +44,7 @@ from common.rig import ConfigError, load_rig
 from services.controller.config import STRATEGIES
 from services.simulator.scenario import load_scenario
 from services.simulator.twin import particle_of
-from tests.harness import REPO, Proc, RigProcesses
+from tools.rigctl import REPO, LoopbackRig, Proc
 
 LAUNCH = REPO / "deploy" / "launch"
 CAN_CHANNEL = "acoustrap"
@@ -139,7 +140,7 @@ def material_of(scenario_path: Path, rig_name: str,
 class System:
     """The whole process set on one router, and the runner's Zenoh views of it."""
 
-    def __init__(self, rig: RigProcesses, scenario: Path, controller_sets: list[str],
+    def __init__(self, rig: LoopbackRig, scenario: Path, controller_sets: list[str],
                  verbose: bool = False, scenario_sets: list[str] | None = None) -> None:
         self.rig = rig
         self.scenario = scenario
@@ -547,7 +548,7 @@ def run(args: argparse.Namespace, scenario: Path,
     strategy = args.strategy or ""
     records: list[TrialRecord] = []
     t0 = time.monotonic()
-    with RigProcesses(rig_name=rig_name) as rig:
+    with LoopbackRig(rig_name=rig_name) as rig:
         system = System(rig, scenario, args.controller_set, verbose=args.verbose,
                         scenario_sets=args.scenario_set)
         try:
