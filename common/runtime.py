@@ -276,6 +276,21 @@ class Service:
 
         self._entities.append(self.session.declare_subscriber(key, on_sample))
 
+    def watch_liveliness(self, key: str, handler: Callable[[str, bool], None]) -> None:
+        """Follow liveliness tokens under ``key`` (e.g. ``keys.alive("locator")``), those
+        already present included: ``handler(token_key, alive)`` on each appearance (True)
+        and disappearance (False). Undeclared with the service's other entities."""
+
+        def on(sample: zenoh.Sample) -> None:
+            try:
+                handler(str(sample.key_expr), sample.kind == zenoh.SampleKind.PUT)
+            except Exception as exc:
+                self.error(f"liveliness handler for {key} failed: {type(exc).__name__}: {exc}")
+
+        self._entities.append(
+            self.session.liveliness().declare_subscriber(key, on, history=True)
+        )
+
     def latest_slot(self, on_drop: Callable[[], None] | None = None) -> LatestSlot:
         """A :class:`LatestSlot` that the runtime closes at shutdown (waking its taker)."""
         slot = LatestSlot(on_drop=on_drop)

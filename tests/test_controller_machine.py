@@ -443,3 +443,19 @@ def test_no_servo_for_a_focus():
     cmd = confirming(mc, "negative")
     out = mc.particle(pstate(5, cmd.position_m + vec(0, 0, 0.002), (0, 0, 0)), now(5))
     assert out.traps == [] and mc.state == CONFIRMING
+
+
+def test_a_prediction_older_than_the_newest_state_is_never_placed() -> None:
+    """States and predictions arrive on different keys: trigger 1's prediction delivered after
+    trigger 3's state must not place a trap (it describes where the particle was going 2
+    frames ago); trigger 3's own prediction then does."""
+    mc = machine()
+    arm(mc)
+    for tid in (1, 2, 3):
+        mc.particle(pstate(tid, pos=CENTRE + FALL * tid / 15), now(tid))
+    assert mc.state == PLACING
+    stale = mc.prediction(pred(1, pos=CENTRE + FALL * (1 / 15 + 0.15)), now(3))
+    assert stale.traps == []
+    fresh = mc.prediction(pred(3, pos=CENTRE + FALL * (3 / 15 + 0.15)), now(3))
+    assert len(fresh.traps) == 1
+    np.testing.assert_allclose(fresh.traps[0].position_m, CENTRE + FALL * (3 / 15 + 0.15))

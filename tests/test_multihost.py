@@ -231,7 +231,7 @@ class NamespaceRig(LoopbackRig):
             router = self.spawn("router", [sys.executable, "-m", "services.router",
                                            "--listen", ROUTER_ENDPOINT,
                                            "--listen", f"unixsock-stream/{self.socket}",
-                                           *self._rig_flags()])
+                                           *self.rig_flags()])
             wait_for(lambda: self.socket.exists() or router.popen.poll() is not None, 20.0,
                      "the router's Unix socket")
             if router.popen.poll() is not None:

@@ -101,7 +101,7 @@ class LoopbackRig:
     def __enter__(self) -> LoopbackRig:
         try:
             router = self.spawn("router", [sys.executable, "-m", "services.router",
-                                           "--listen", self.endpoint, *self._rig_flags()])
+                                           "--listen", self.endpoint, *self.rig_flags()])
             wait_port(self.port, proc=router.popen)
             self.session = open_session(connect=[self.endpoint], listen=["tcp/127.0.0.1:0"])
             self.wait_alive("router")
@@ -121,7 +121,8 @@ class LoopbackRig:
                 self.session.close()
             self.session = None
 
-    def _rig_flags(self) -> list[str]:
+    def rig_flags(self) -> list[str]:
+        """The ``--rig-set`` flags every process of this rig gets (its name, overrides)."""
         out: list[str] = []
         for s in self.rig_set:
             out += ["--rig-set", s]
@@ -146,7 +147,7 @@ class LoopbackRig:
         """Start ``python -m services.<service>`` connected to this router, and (by default)
         wait for its liveliness token."""
         argv = [sys.executable, "-m", f"services.{service}", "--connect", self.endpoint,
-                *self._rig_flags(), *args]
+                *self.rig_flags(), *args]
         if instance is not None:
             argv += ["--instance", instance]
         proc = self.spawn(f"{service}-{instance or SINGLETON}", argv)

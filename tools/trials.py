@@ -155,7 +155,7 @@ class System:
         """Start one service through its launch script (or ``python -m``) and wait for its
         liveliness token."""
         script = LAUNCH / f"{service}.sh"
-        flags = ["--connect", self.rig.endpoint, *self.rig._rig_flags(), *args]
+        flags = ["--connect", self.rig.endpoint, *self.rig.rig_flags(), *args]
         if instance is not None:
             flags += ["--instance", instance]
         if service == "camera" and not script.exists():

@@ -57,12 +57,8 @@ class ControllerService(Service):
         self.subscribe(k.topic("timing", Topic.ESTIMATE), m.TimingEstimate, self._on_timing)
         self.subscribe(k.topic("controller", Topic.COMMAND), m.ControllerCommand,
                        lambda msg: self._feed(self.machine.command, msg))
-        self._watchers = [
-            self.session.liveliness().declare_subscriber(
-                k.alive(name), self._on_alive, history=True
-            )
-            for name in self.cfg.dependency_list()
-        ]
+        for name in self.cfg.dependency_list():
+            self.watch_liveliness(k.alive(name), self._on_alive)
         self.state = self.machine.state
 
     # -- inputs ---------------------------------------------------------------------------
@@ -70,13 +66,12 @@ class ControllerService(Service):
         with self.lock:
             self.machine.timing(est)
 
-    def _on_alive(self, sample: Any) -> None:
+    def _on_alive(self, key: str, alive: bool) -> None:
         try:
-            _, service, _ = Keys.parse_alive(str(sample.key_expr))
+            _, service, _ = Keys.parse_alive(key)
         except ValueError as exc:
             self.error(f"liveliness: {exc}")
             return
-        alive = str(sample.kind).endswith("PUT")
         self.log.info("dependency %s %s", service, "alive" if alive else "gone")
         self._feed(lambda s, now: self.machine.dependency(s, alive, now), service)
 
@@ -119,8 +114,6 @@ class ControllerService(Service):
                 self.count("heartbeats_withheld")
 
     def teardown(self) -> None:
-        for w in self._watchers:
-            w.undeclare()
         # Leave the array off when the controller stops (best effort: the session still works).
         with self.lock:
             if self.machine.state != "idle":

@@ -415,8 +415,12 @@ class TrappingMachine:
     def prediction(self, pred: m.Prediction, now_ns: int) -> Output:
         """A Prediction from the locator: the strategy places the trap while placing."""
         out = Output()
-        self.latest_prediction = pred
-        if self.state != PLACING or pred.trace.trigger_id <= self.used_trigger:
+        tid = pred.trace.trigger_id
+        # States and predictions travel on different keys and may arrive out of order: a
+        # prediction older than the newest state seen is stale and never placed.
+        if self.latest_prediction is None or tid >= self.latest_prediction.trace.trigger_id:
+            self.latest_prediction = pred
+        if self.state != PLACING or tid <= self.used_trigger or tid < (self.last_trigger or 0):
             return out
         if self.strategy.waits_for_applied and not self._settled():
             return out
