@@ -119,3 +119,23 @@ class ShmPool:
             return payload
         buf[0 : len(payload)] = payload
         return buf
+
+
+def get_replies(session: zenoh.Session, selector: Any, timeout_s: float,
+                retry_s: float = 0.05) -> list[Any]:
+    """``session.get`` that asks again while it gets no reply at all, until ``timeout_s``.
+
+    A query from a session that has just opened can meet no queryable yet (the router has not
+    told it about them): it then comes back at once, empty, and nothing was done by anyone, so
+    asking again is safe for any query. Returns the replies of the first query that got any
+    (ok or error), or [] at the deadline.
+    """
+    import time
+
+    deadline = time.monotonic() + timeout_s
+    while True:
+        remaining = deadline - time.monotonic()
+        replies = list(session.get(selector, timeout=max(0.05, remaining)))
+        if replies or time.monotonic() + retry_s >= deadline:
+            return replies
+        time.sleep(retry_s)

@@ -27,7 +27,7 @@ from typing import Any
 
 from common import messages as m
 from common.keys import SINGLETON, Keys
-from common.zsession import loopback_endpoint, open_session
+from common.zsession import get_replies, loopback_endpoint, open_session
 
 REPO = Path(__file__).resolve().parent.parent
 
@@ -133,8 +133,9 @@ class LoopbackRig:
         """Start any command with output to a log file in the test's temp dir."""
         log_path = self.tmp / f"{name}-{len(self.procs)}.log"
         log = open(log_path, "wb")  # noqa: SIM115 - closed with the process
-        full_env = {"OPENBLAS_NUM_THREADS": "1", **os.environ, "PYTHONUNBUFFERED": "1",
-                    **(env or {})}
+        # launch scripts run the interpreter that runs this (the CI's venv, a user's .venv)
+        full_env = {"OPENBLAS_NUM_THREADS": "1", "ACOUSTRAP_PYTHON": sys.executable,
+                    **os.environ, "PYTHONUNBUFFERED": "1", **(env or {})}
         popen = subprocess.Popen(argv, cwd=REPO, stdout=log, stderr=subprocess.STDOUT,
                                  env=full_env, stdin=subprocess.DEVNULL)
         log.close()
@@ -214,7 +215,7 @@ class LoopbackRig:
     def status(self, service: str, instance: str | None = None, timeout: float = 5.0) -> m.Status:
         """Query one process's status."""
         key = self.keys.status(service, instance)
-        for reply in self.session.get(key, timeout=timeout):
+        for reply in get_replies(self.session, key, timeout):
             if reply.ok is not None:
                 return m.decode(reply.ok.payload.to_bytes(), reply.ok.encoding, m.Status)
         raise TimeoutError(f"no status reply on {key}")

@@ -41,6 +41,7 @@ import numpy as np
 from common import messages as m
 from common.keys import Topic
 from common.rig import ConfigError, load_rig
+from common.zsession import get_replies
 from services.controller.config import STRATEGIES
 from services.simulator.scenario import load_scenario
 from services.simulator.twin import particle_of
@@ -247,7 +248,7 @@ class System:
     def query_sim(self, what: str, params: str = "") -> m.SimTruth:
         """Ask one of the simulator's queryables (reset, drop, truth)."""
         key = self.rig.keys.topic("simulator", what) + (f"?{params}" if params else "")
-        for reply in self.rig.session.get(key, timeout=10.0):
+        for reply in get_replies(self.rig.session, key, 10.0):
             if reply.ok is not None:
                 return m.decode(reply.ok.payload.to_bytes(), reply.ok.encoding, m.SimTruth)
             raise RuntimeError(f"simulator/{what}: {reply.err.payload.to_bytes().decode()}")

@@ -34,6 +34,7 @@ from common.calibration import (
 from common.keys import Topic
 from common.rig import ConfigError
 from common.runtime import Service
+from common.zsession import get_replies
 from services.locator.core import Locator, LocatorConfig, Output
 
 
@@ -91,7 +92,8 @@ class LocatorService(Service):
             return
         key = self.keys.topic("calibration", Topic.CALIBRATION)
         if self.cfg.calibration_query_timeout_s > 0:
-            for reply in self.session.get(key, timeout=self.cfg.calibration_query_timeout_s):
+            timeout = self.cfg.calibration_query_timeout_s
+            for reply in get_replies(self.session, key, timeout):
                 if reply.ok is None:
                     continue
                 try:

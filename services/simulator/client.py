@@ -7,7 +7,6 @@ simulator's own message.
 
 from __future__ import annotations
 
-import time
 from collections.abc import Sequence
 from typing import Any
 
@@ -15,6 +14,7 @@ import zenoh
 
 from common import messages as m
 from common.keys import Keys, Topic
+from common.zsession import get_replies
 from services.simulator.service import SERVICE, TOPIC_DROP, TOPIC_HYDROPHONE, TOPIC_RESET
 
 
@@ -34,22 +34,12 @@ class SimulatorClient:
     def _get(self, topic: str, params: dict[str, str], expected: type) -> Any:
         key = self.keys.topic(SERVICE, topic)
         selector = zenoh.Selector(key, params) if params else key
-        deadline = time.monotonic() + self.timeout_s
-        # A query that comes back at once with no reply met no queryable (a session that has
-        # just opened may not have learnt the simulator's yet): nothing was done, so asking
-        # again until the deadline is safe even for drop/reset.
-        while True:
-            remaining = deadline - time.monotonic()
-            for reply in self.session.get(selector, timeout=max(0.1, remaining)):
-                if reply.ok is not None:
-                    return m.decode(reply.ok.payload.to_bytes(), reply.ok.encoding, expected)
-                why = reply.err.payload.to_bytes().decode(errors="replace")
-                raise SimulatorError(f"{key}: {why}")
-            if time.monotonic() + 0.05 >= deadline:
-                raise SimulatorError(
-                    f"{key}: no reply within {self.timeout_s} s (is the simulator up?)"
-                )
-            time.sleep(0.05)
+        for reply in get_replies(self.session, selector, self.timeout_s):
+            if reply.ok is not None:
+                return m.decode(reply.ok.payload.to_bytes(), reply.ok.encoding, expected)
+            why = reply.err.payload.to_bytes().decode(errors="replace")
+            raise SimulatorError(f"{key}: {why}")
+        raise SimulatorError(f"{key}: no reply within {self.timeout_s} s (is the simulator up?)")
 
     def reset(self, seed: int | None = None) -> m.SimTruth:
         """New episode without a particle (re-seeded with ``seed`` when given)."""
