@@ -513,6 +513,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="extra --set flag for the controller (repeatable)")
     p.add_argument("--scenario-set", action="append", default=[], metavar="SECTION.KEY=VALUE",
                    help="override one key of the scenario (repeatable)")
+    p.add_argument("--rig-set", action="append", default=[], metavar="SECTION.FIELD=VALUE",
+                   help="override one rig field for every process, e.g. can.fd=true")
     p.add_argument("--json", required=True, help="write the records and summary here")
     p.add_argument("--verbose", action="store_true", help="print processes and transitions")
     return p
@@ -528,6 +530,7 @@ def validate(args: argparse.Namespace) -> Path:
         raise ConfigError(f"--timeout-s = {args.timeout_s}: must exceed --hold-s")
     if args.seed < 0:
         raise ConfigError(f"--seed = {args.seed}: must be ≥ 0")
+    load_rig(overrides=args.rig_set)  # a bad --rig-set is refused before anything starts
     path = Path(args.scenario)
     if not path.is_absolute():
         path = (Path.cwd() / path).resolve()
@@ -549,7 +552,7 @@ def run(args: argparse.Namespace, scenario: Path,
     strategy = args.strategy or ""
     records: list[TrialRecord] = []
     t0 = time.monotonic()
-    with LoopbackRig(rig_name=rig_name) as rig:
+    with LoopbackRig(rig_name=rig_name, rig_set=args.rig_set) as rig:
         system = System(rig, scenario, args.controller_set, verbose=args.verbose,
                         scenario_sets=args.scenario_set)
         try:
