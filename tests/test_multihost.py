@@ -14,7 +14,7 @@ router and its puts never arrive; the camera's certificate can put detections bu
 commands, phases or operator commands (while the host's certificate can put a trap command);
 a full trapping trial across the namespaces over TLS; the camera PC's cable cut and restored
 (liveliness DELETE and PUT, the loop recovers); the array PC's cable cut (the gateway's
-watchdog holds the last hologram, the controller goes to a safe state) and restored.
+watchdog switches the array off, the controller goes to a safe state) and restored.
 
 Everything started here (processes by PID, namespaces and their links) ends in finally/fixture
 teardown, also when a check fails. Needs root, ``ip`` (iproute2) and ``openssl``; skips with the
@@ -538,9 +538,9 @@ def test_camera_link_cut_and_restored(deployment, loop) -> None:
 
 def test_array_link_cut_trips_the_gateway_watchdog(deployment, loop) -> None:
     """The array PC's cable out during a drop: the gateway hears no heartbeat and applies its
-    watchdog policy (hold the last hologram), the controller sees the hologram and gateway
-    tokens go and takes its safe state (fault); cable back: tokens return, the controller
-    recovers (armed) and a drop is trapped again."""
+    watchdog policy (array off, deploy/config/gateway.toml), the controller sees the hologram
+    and gateway tokens go and takes its safe state (fault); cable back: tokens return, the
+    controller recovers (armed) and a drop is trapped again."""
     net, rig, _configs = deployment
     system = loop
     material = system.material[0]
@@ -569,7 +569,7 @@ def test_array_link_cut_trips_the_gateway_watchdog(deployment, loop) -> None:
     print(f"controller: {recovered.state}: {recovered.reason}")
     gw = settled_status(rig, "gateway")
     assert gw.counters.get("watchdog_trips", 0) > trips_before, gw.counters
-    assert "holding the last hologram" in gw.last_error, gw.last_error
+    assert "array off" in gw.last_error, gw.last_error  # deploy/config/gateway.toml: action = "off"
     records = trap_one(system, seed=31)
     assert records[-1].trapped, [r.outcome for r in records]
 
