@@ -53,6 +53,10 @@ def wait_port(port: int, timeout: float = 10.0, proc: subprocess.Popen | None = 
     raise TimeoutError(f"nothing listens on 127.0.0.1:{port} after {timeout} s")
 
 
+def _exit_on_sigterm(signum: int, _frame: Any) -> None:
+    raise SystemExit(128 + signum)
+
+
 class Proc:
     """A started process with its log file."""
 
@@ -99,6 +103,11 @@ class LoopbackRig:
 
     # -- lifecycle --------------------------------------------------------------------
     def __enter__(self) -> LoopbackRig:
+        # SIGTERM to the program that runs the rig (a trial runner, the demo, pytest) ends its
+        # processes too: turn it into SystemExit so that __exit__ runs.
+        self._old_sigterm = None
+        if threading.current_thread() is threading.main_thread():
+            self._old_sigterm = signal.signal(signal.SIGTERM, _exit_on_sigterm)
         try:
             router = self.spawn("router", [sys.executable, "-m", "services.router",
                                            "--listen", self.endpoint, *self.rig_flags()])
@@ -116,6 +125,9 @@ class LoopbackRig:
     def close(self) -> None:
         for p in reversed(self.procs):
             p.stop()
+        if getattr(self, "_old_sigterm", None) is not None:
+            signal.signal(signal.SIGTERM, self._old_sigterm)
+            self._old_sigterm = None
         if self.session is not None:
             with contextlib.suppress(Exception):
                 self.session.close()
