@@ -5,5 +5,5 @@
 # port and the virtual channel; extra flags pass through. -H 127.0.0.1 comes last so that it
 # always wins: the server binds every address by default.
 source "$(dirname "$0")/_env.sh"
-exec "$PY" -m can_remote -i virtual -c "${ACOUSTRAP_CAN_CHANNEL:-acoustrap}" \
-    -p "${ACOUSTRAP_CAN_PORT:-54701}" "$@" -H 127.0.0.1
+CH="${ACOUSTRAP_CAN_CHANNEL:-acoustrap}"; PORT="${ACOUSTRAP_CAN_PORT:-54701}"
+exec "$PY" -m can_remote -i virtual -c "$CH" -p "$PORT" "$@" -H 127.0.0.1
