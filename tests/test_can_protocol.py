@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import contextlib
+from collections.abc import Iterator
 from pathlib import Path
 
 import can
@@ -18,7 +20,7 @@ from common.can.emulator import EmulatorCore
 from common.can.frame import Frame
 from common.can.simbus import SimulatedLink
 from common.can.transfer import Sender
-from common.can.wiretime import BusTiming
+from common.can.wiretime import BusTiming, frame_time_bounds_s
 from common.rig import load_rig
 
 TIMING = BusTiming(500_000, 2_000_000)
@@ -210,7 +212,11 @@ def test_bus_arguments_from_configuration() -> None:
     remote = bus_kwargs(BusConfig(interface="remote", port=5555, channel="x"), True, 500_000,
                         2_000_000)
     assert remote == {"interface": "remote", "channel": "ws://127.0.0.1:5555/x",
-                      "bitrate": 500_000, "fd": True, "data_bitrate": 2_000_000}
+                      "bitrate": 500_000, "fd": True, "data_bitrate": 2_000_000,
+                      "preserve_timestamps": True}
+    server_stamps = bus_kwargs(BusConfig(interface="remote", sender_timestamps=False), False,
+                               500_000, 2_000_000)
+    assert "preserve_timestamps" not in server_stamps
     assert bus_kwargs(BusConfig(interface="socketcan", channel="can0"), False, 500_000,
                       2_000_000) == {"interface": "socketcan", "channel": "can0", "fd": False}
     pcan = bus_kwargs(BusConfig(interface="pcan", channel="PCAN_USBBUS1"), True, 500_000,
@@ -232,3 +238,41 @@ def test_virtual_bus_link_carries_frames() -> None:
     finally:
         a.close()
         b.close()
+
+
+class BatchRecordingLink(SimulatedLink):
+    """A simulated link that notes which frames were sent inside a batch."""
+
+    def __init__(self, core: EmulatorCore) -> None:
+        super().__init__(core)
+        self.inside = False
+        self.batches: list[list[Frame]] = []
+
+    @contextlib.contextmanager
+    def batch(self) -> Iterator[None]:
+        self.inside = True
+        self.batches.append([])
+        try:
+            yield
+        finally:
+            self.inside = False
+
+    def send(self, frame: Frame) -> None:
+        if self.inside:
+            self.batches[-1].append(frame)
+        super().send(frame)
+
+
+@pytest.mark.parametrize("fd", [False, True])
+def test_a_round_starts_with_one_batch_of_first_burst_wire_time(fd: bool) -> None:
+    """BEGIN and the first chunks go out as one batch: the fewest frames whose unstuffed wire
+    time reaches ``first_burst_s`` (so the wire has work while the receiver wakes up)."""
+    tiling = p.Tiling(50, 50, 2, 2)
+    fmt = p.FrameFormat(fd=fd)
+    link = BatchRecordingLink(EmulatorCore(tiling, TIMING, fmt))
+    sender = Sender(link, tiling, fmt, TIMING)
+    assert sender.apply(np.zeros((50, 50), np.uint16), 8).ok
+    (burst,) = link.batches
+    assert p.decode_frame(burst[0]) == p.Begin(seq=1, bits=8, fd=fd, boards_x=2, boards_y=2)
+    lo = [frame_time_bounds_s(f, TIMING)[0] for f in burst]
+    assert sum(lo) >= sender.config.first_burst_s > sum(lo[:-1])

@@ -216,3 +216,36 @@ def test_services_exit_cleanly_on_sigterm(can_rig: CanRig) -> None:
     for name in ("gateway", "fpga_emulator"):
         proc = [p for p in rig.procs if p.name.startswith(name)][-1]
         assert proc.stop() == 0, proc.log()[-2000:]
+
+
+def test_remote_link_keeps_the_senders_stamps_and_batches() -> None:
+    """Through the real CAN server: a frame carries the moment its sender handed it to the bus
+    (not the relay's), and frames sent in a batch leave together, in order, when it closes."""
+    from common.can.bus import BusConfig, BusLink, open_bus
+    from common.can.frame import Frame
+
+    with RigProcesses() as rig:
+        _, url = rig.start_can_server()
+        cfg = BusConfig(interface="remote", port=int(url.rsplit(":", 1)[1].strip("/")))
+        tx = BusLink(open_bus(cfg, True, 500_000, 2_000_000), cfg)
+        rx = BusLink(open_bus(cfg, True, 500_000, 2_000_000), cfg)
+        try:
+            frames = [Frame(0x400 + i, bytes([i]) * 64, is_fd=True, brs=True) for i in range(5)]
+            t0 = time.time()
+            with tx.batch():
+                for f in frames[:3]:
+                    tx.send(f)
+                t_batched = time.time()
+                assert rx.recv_stamped(0.1) is None  # held back while the batch is open
+            for f in frames[3:]:
+                tx.send(f)
+            got = [rx.recv_stamped(5.0) for _ in frames]
+            assert [g[0] for g in got if g is not None] == frames
+            stamps = [g[1] for g in got if g is not None]
+            # the batched frames reached the server ≥ 0.1 s after they were sent: their stamps
+            # are still the sender's
+            assert t0 <= stamps[0] <= stamps[1] <= stamps[2] <= t_batched
+            assert stamps[2] <= stamps[3] <= stamps[4] <= time.time()
+        finally:
+            tx.close()
+            rx.close()

@@ -6,12 +6,22 @@ Interfaces: ``socketcan`` (Linux; bit rates are set with ``ip link``, ``fd`` is 
 simulated rig's bus; the server is ``python -m can_remote -i virtual -c CHANNEL -H 127.0.0.1
 -p PORT``). Only ``virtual`` and ``remote`` are exercised by the tests; the hardware
 interfaces are built from python-can's documented arguments.
+
+Timestamps: :class:`BusLink` stamps every frame it sends with the wall clock at the moment it
+hands it to the bus. Hardware adapters replace that with their own stamp; on a
+python-can-remote bus ``bus.sender_timestamps`` (default on) asks the server's virtual bus to
+keep it (python-can's ``preserve_timestamps``), so a receiver sees when the frame was queued
+for the wire, like a socketcan or hardware-stamping adapter's TX time, not when the Python
+server got round to relaying it (0.05 … 0.8 ms later on a 2-core machine, varying with load).
+The FPGA emulator uses that stamp as the moment the frame entered the wire.
 """
 
 from __future__ import annotations
 
+import contextlib
 import socket
 import time
+from collections.abc import Iterator
 from dataclasses import dataclass
 from typing import Any, ClassVar
 
@@ -34,6 +44,7 @@ class BusConfig:
     send_retries: int = 5  # a refused send (ENOBUFS, bus error) is retried this many times
     send_retry_wait_s: float = 0.002  # wait before each retry, s (doubles every time)
     sample_point_pct: float = 80.0  # pcan FD bit timing
+    sender_timestamps: bool = True  # remote only: the server keeps the sender's frame stamps
 
     RULES: ClassVar[dict[str, Any]] = {
         "interface": INTERFACES,
@@ -56,6 +67,8 @@ def bus_kwargs(cfg: BusConfig, fd: bool, bitrate: int, data_bitrate: int) -> dic
             "channel": f"ws://{cfg.host}:{cfg.port}/{cfg.channel}",
             "bitrate": bitrate,
         }
+        if cfg.sender_timestamps:
+            kw["preserve_timestamps"] = True
         if fd:
             kw.update(fd=True, data_bitrate=data_bitrate)
         return kw
@@ -133,10 +146,12 @@ class BusLink:
         time.sleep(max(0.0, seconds))
 
     def send(self, frame: Frame) -> None:
+        """Send ``frame``, stamped with the wall clock as it is handed to the bus."""
         msg = to_message(frame)
         wait = self.cfg.send_retry_wait_s
         for attempt in range(self.cfg.send_retries + 1):
             try:
+                msg.timestamp = time.time()
                 self.bus.send(msg)
                 return
             except (can.CanError, OSError) as exc:
@@ -149,14 +164,32 @@ class BusLink:
                 time.sleep(wait)
                 wait *= 2
 
+    @contextlib.contextmanager
+    def batch(self) -> Iterator[None]:
+        """Frames sent inside leave in one TCP write when it ends (``TCP_CORK`` on the
+        python-can-remote websocket; a no-op for other interfaces, whose drivers queue each
+        frame for the controller at once). Each frame keeps the stamp of its own send."""
+        sock = getattr(self.bus, "socket", None)
+        cork = getattr(socket, "TCP_CORK", None)
+        if self.cfg.interface != "remote" or not isinstance(sock, socket.socket) or cork is None:
+            yield
+            return
+        sock.setsockopt(socket.IPPROTO_TCP, cork, 1)
+        try:
+            yield
+        finally:
+            with contextlib.suppress(OSError):  # a closed socket: the next send reports it
+                sock.setsockopt(socket.IPPROTO_TCP, cork, 0)
+
     def recv(self, timeout_s: float) -> Frame | None:
         got = self.recv_stamped(timeout_s)
         return None if got is None else got[0]
 
     def recv_stamped(self, timeout_s: float) -> tuple[Frame, float] | None:
         """The next data frame and its bus timestamp (python-can's ``Message.timestamp``:
-        wall-clock seconds from the interface; for python-can-remote, when the server put it
-        on its bus), or None after ``timeout_s``."""
+        wall-clock seconds from the interface; for python-can-remote, when the sender queued it
+        with ``sender_timestamps``, else when the server put it on its bus), or None after
+        ``timeout_s``."""
         deadline = time.monotonic() + max(0.0, timeout_s)
         while True:
             remaining = deadline - time.monotonic()

@@ -9,6 +9,7 @@ fault property checks and the benchmark's in-process reference run on it.
 
 from __future__ import annotations
 
+import contextlib
 from collections import deque
 
 from common.can.emulator import ArrayEvent, EmulatorCore, Transmit
@@ -34,6 +35,10 @@ class SimulatedLink:
     def send(self, frame: Frame) -> None:
         self.core.receive(frame, self.t_s)
         self.t_s += self.send_cost_s
+
+    def batch(self) -> contextlib.nullcontext[None]:
+        """Nothing to batch: each frame reaches the core when sent."""
+        return contextlib.nullcontext()
 
     def _run_until(self, t_s: float) -> None:
         for out in self.core.advance(t_s):

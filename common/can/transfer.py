@@ -18,7 +18,11 @@ BEGIN discards the partial back buffers.
 
 Pacing: the sender keeps at most ``tx_window_s`` of (unstuffed) wire time queued ahead of the
 bus, like a short socketcan transmit queue: the CPU work of sending is spread over the
-transfer instead of one burst, and a superseded hologram can still be abandoned.
+transfer instead of one burst, and a superseded hologram can still be abandoned. The first
+``first_burst_s`` of every round (BEGIN and the first chunks) is handed to the link as one
+batch: the first write after a pause wakes the receiving side (the CAN server on the simulated
+rig), and on a 2-core machine the sender then often loses its CPU for 0.1 … 0.5 ms, during
+which the wire would idle after the short BEGIN.
 
 Timeouts follow the wire-time model: an ACK is due by the worst-case wire time of everything
 the sender has queued plus the ACK frames themselves, plus ``ack_margin_s``.
@@ -26,7 +30,9 @@ the sender has queued plus the ACK frames themselves, plus ``ack_margin_s``.
 
 from __future__ import annotations
 
+import itertools
 from collections.abc import Callable
+from contextlib import AbstractContextManager
 from dataclasses import dataclass, field
 from typing import ClassVar, Protocol
 
@@ -56,6 +62,10 @@ class Link(Protocol):
     def sleep(self, seconds: float) -> None:
         """Let ``seconds`` pass (frames received meanwhile stay queued for :meth:`recv`)."""
 
+    def batch(self) -> AbstractContextManager[None]:
+        """Frames sent inside are handed on together when it ends (each keeps the stamp of
+        its own :meth:`send`); links that cannot batch return a context that does nothing."""
+
 
 @dataclass(frozen=True)
 class SenderConfig:
@@ -64,12 +74,14 @@ class SenderConfig:
     max_retries: int = 3  # extra rounds after the first, for buffers and for the commit each
     ack_margin_s: float = 0.1  # ACK deadline beyond the worst-case wire time, s
     tx_window_s: float = 0.003  # keep at most this much wire time queued ahead (0: no limit)
+    first_burst_s: float = 0.0005  # wire time handed on as one batch at the start of a round
     abort_superseded: bool = False
 
     RULES: ClassVar[dict[str, tuple[float, float]]] = {
         "max_retries": (0, 100),
         "ack_margin_s": (0.0, 10.0),
         "tx_window_s": (0.0, 10.0),
+        "first_burst_s": (0.0, 0.1),
     }
 
 
@@ -228,13 +240,9 @@ class Sender:
         todo, need_begin, first = set(all_boards), True, True
         while True:
             if need_begin:
-                self._send(holo.begin)
                 todo = set(all_boards)
-            for b in sorted(todo):
-                for frame in holo.chunks(b):
-                    if first and self.config.abort_superseded and superseded and superseded():
-                        raise _SupersededError
-                    self._send(frame)
+            abortable = superseded if first and self.config.abort_superseded else None
+            self._send_round(holo, todo, need_begin, abortable)
             first = False
             tag = self._next_tag()
             self._send(p.check_frame(self.fmt, res.seq, tag))
@@ -272,6 +280,31 @@ class Sender:
                 "buffers: " + "; ".join(f"board {b}: {w}" for b, w in problems.items())
             )
             todo = set(problems)
+
+    def _send_round(
+        self,
+        holo: p.HologramFrames,
+        boards: set[int],
+        begin: bool,
+        superseded: Callable[[], bool] | None,
+    ) -> None:
+        """BEGIN (if ``begin``) and the chunks of ``boards``; the first ``first_burst_s`` of wire
+        time as one batch. With ``superseded``, stop before any chunk once it says so."""
+        chunks = itertools.chain.from_iterable(holo.chunks(b) for b in sorted(boards))
+        burst_ns = self.link.now_ns() + int(1e9 * self.config.first_burst_s)
+        with self.link.batch():
+            if begin:
+                self._send(holo.begin)
+            for frame in chunks:
+                if superseded is not None and superseded():
+                    raise _SupersededError
+                self._send(frame)
+                if self._free_lo_ns >= burst_ns:
+                    break
+        for frame in chunks:
+            if superseded is not None and superseded():
+                raise _SupersededError
+            self._send(frame)
 
     def _commit(self, res: TransferResult, seq: int, enable: bool, holo: p.HologramFrames) -> None:
         todo = set(range(self.tiling.n_boards))
