@@ -88,7 +88,7 @@ def test_bad_inputs_name_the_field() -> None:
 def test_every_frame_kind_round_trips() -> None:
     tiling = p.Tiling(50, 50, 2, 2)
     for fmt in (p.FrameFormat(fd=False), p.FrameFormat(fd=True)):
-        assert p.decode_frame(p.begin_frame(fmt, 7, 5, tiling)) == p.Begin(7, 5, fmt.fd, 2, 2)
+        assert p.decode_frame(p.begin_frame(fmt, 7, 5, tiling, 8)) == p.Begin(7, 5, fmt.fd, 2, 2, 8)
         assert p.decode_frame(p.check_frame(fmt, 9, 4)) == p.Check(9, 4)
         assert p.decode_frame(p.commit_frame(fmt, 9, True, 5)) == p.Commit(9, True, 5)
         assert p.decode_frame(p.output_frame(fmt, False, 6)) == p.Output(False, 6)
@@ -128,9 +128,10 @@ def test_committed_dbc_is_what_the_generator_writes() -> None:
 def test_dbc_matches_the_protocol(db: cantools.database.can.Database) -> None:
     fmt = p.FrameFormat()
     tiling = p.Tiling(50, 50, 2, 2)
-    begin = p.begin_frame(fmt, 17, 6, tiling)
+    begin = p.begin_frame(fmt, 17, 6, tiling, 33)
     assert db.decode_message(begin.arbitration_id, begin.data) == {
-        "Seq": 17, "Bits": 6, "FdChunks": 0, "BoardsX": 2, "BoardsY": 2, "Crc8": begin.data[-1]}
+        "Seq": 17, "Bits": 6, "FdChunks": 0, "BoardsX": 2, "BoardsY": 2, "Tag": 33,
+        "Crc8": begin.data[-1]}
     commit = p.commit_frame(fmt, 3, True, 77)
     got = db.decode_message(commit.arbitration_id, commit.data)
     assert (got["Seq"], got["Enable"], got["Tag"]) == (3, 1, 77)
@@ -143,7 +144,7 @@ def test_dbc_matches_the_protocol(db: cantools.database.can.Database) -> None:
     assert not db.get_message_by_frame_id(p.CHUNK_CLASSIC_BASE + 9).is_fd
     # cantools encodes a BEGIN byte-identical to the protocol's (CRC-8 given as a signal)
     enc = db.encode_message(p.ID_BEGIN, {"Seq": 17, "Bits": 6, "FdChunks": 0, "BoardsX": 2,
-                                         "BoardsY": 2, "Crc8": begin.data[-1]})
+                                         "BoardsY": 2, "Tag": 33, "Crc8": begin.data[-1]})
     assert bytes(enc) == begin.data
 
 
@@ -273,6 +274,7 @@ def test_a_round_starts_with_one_batch_of_first_burst_wire_time(fd: bool) -> Non
     sender = Sender(link, tiling, fmt, TIMING)
     assert sender.apply(np.zeros((50, 50), np.uint16), 8).ok
     (burst,) = link.batches
-    assert p.decode_frame(burst[0]) == p.Begin(seq=1, bits=8, fd=fd, boards_x=2, boards_y=2)
+    assert p.decode_frame(burst[0]) == p.Begin(seq=1, bits=8, fd=fd, boards_x=2, boards_y=2,
+                                               tag=1)
     lo = [frame_time_bounds_s(f, TIMING)[0] for f in burst]
     assert sum(lo) >= sender.config.first_burst_s > sum(lo[:-1])

@@ -1,8 +1,10 @@
 """What one FPGA board does with the protocol's frames (docs/can-protocol.md, "Board").
 
 A board holds a front buffer (what its outputs drive) and a back buffer (what is being
-received). BEGIN resets the back buffer; chunks of the board's own index range fill it; CHECK
-makes the board report the back buffer's CRC-32 and whether it is complete; COMMIT swaps
+received). BEGIN resets the back buffer; chunks of the board's own index range fill it; the
+chunk that completes it makes the board report the back buffer's CRC-32 by itself, once,
+with BEGIN's tag; CHECK makes it report the back buffer's CRC-32 and whether it is complete
+at any time (after a retransmission, or when a report went missing); COMMIT swaps
 the buffers, but only if the back buffer is complete and belongs to the committed sequence
 number, so a partial hologram can never reach the outputs. The FPGA emulator runs one
 :class:`Board` per tile; real boards implement the same state machine in their logic.
@@ -34,6 +36,9 @@ class Board:
         self._back_bits = 8
         self._back_fd = False
         self._got = bytearray()
+        self._missing = 0
+        self._report_tag = 0  # BEGIN's tag, echoed by the report of the completed buffer
+        self._reported = True  # the completed buffer has been reported since BEGIN
         self._first = 0
         self._size = p.CLASSIC_CHUNK_BYTES
         self._nbytes = 0
@@ -48,7 +53,14 @@ class Board:
     @property
     def missing(self) -> int:
         """Chunks of the current back buffer not received yet."""
-        return len(self._got) - sum(self._got) if self._receiving else 0
+        return self._missing if self._receiving else 0
+
+    def _buffer_ack(self, tag: int) -> p.Ack:
+        if not self._receiving:
+            return self._ack(p.AckKind.BUFFER, 0, self._back_seq, tag, b"")
+        body = bytes(self._back[: self._nbytes])
+        flags = p.FLAG_COMPLETE if self._missing == 0 else 0
+        return self._ack(p.AckKind.BUFFER, flags, self._back_seq, tag, body)
 
     def back_complete(self) -> bool:
         return self._receiving and self.missing == 0
@@ -65,16 +77,11 @@ class Board:
     def handle(self, rec: p.Record) -> p.Ack | None:
         """Apply one frame; return the ACK to send, if the frame asks for one."""
         if isinstance(rec, p.Chunk):
-            self._on_chunk(rec)
-            return None
+            return self._on_chunk(rec)
         if isinstance(rec, p.Begin):
             return self._on_begin(rec)
         if isinstance(rec, p.Check):
-            if not self._receiving:
-                return self._ack(p.AckKind.BUFFER, 0, self._back_seq, rec.tag, b"")
-            body = bytes(self._back[: self._nbytes])
-            flags = p.FLAG_COMPLETE if self.missing == 0 else 0
-            return self._ack(p.AckKind.BUFFER, flags, self._back_seq, rec.tag, body)
+            return self._buffer_ack(rec.tag)
         if isinstance(rec, p.Commit):
             return self._on_commit(rec)
         if isinstance(rec, p.Output):
@@ -99,16 +106,26 @@ class Board:
         self._nbytes = layout.n_bytes(self.index)
         n = layout.n_chunks(self.index)
         self._got = bytearray(n)
+        self._missing = n
         self._back = bytearray(n * self._size)
+        self._report_tag, self._reported = rec.tag, False
         return None
 
-    def _on_chunk(self, rec: p.Chunk) -> None:
+    def _on_chunk(self, rec: p.Chunk) -> p.Ack | None:
+        """Store a chunk of this board's range; the one that completes the back buffer for the
+        first time since BEGIN is answered with the report (BUFFER, BEGIN's tag)."""
         k = rec.index - self._first
         if not self._receiving or rec.fd != self._back_fd or not 0 <= k < len(self._got):
             self.ignored += 1
-            return
+            return None
         self._back[k * self._size : (k + 1) * self._size] = rec.data
-        self._got[k] = 1
+        if not self._got[k]:
+            self._got[k] = 1
+            self._missing -= 1
+        if self._missing == 0 and not self._reported:
+            self._reported = True
+            return self._buffer_ack(self._report_tag)
+        return None
 
     def _on_commit(self, rec: p.Commit) -> p.Ack:
         if self.back_complete() and rec.seq == self._back_seq:

@@ -63,17 +63,20 @@ def generate() -> str:
         + _sig("FdChunks", 16, 1, "Boards")
         + _sig("BoardsX", 24, 8, "Boards", p.MAX_BOARDS)
         + _sig("BoardsY", 32, 8, "Boards", p.MAX_BOARDS)
+        + _sig("Tag", 40, 8, "Boards")
         + _crc8_sig(p.BEGIN_LEN, "Boards")
         + "\n"
     )
     comments.append(f'CM_ BO_ {p.ID_BEGIN} "A hologram starts: reset back buffers for Seq at '
-                    'Bits per element; a board configured for another tiling answers REFUSED.";')
+                    'Bits per element; each board reports (Ack kind BUFFER, this Tag) when its '
+                    'last chunk arrives; a board configured for another tiling answers '
+                    'REFUSED.";')
 
     out.append(f"BO_ {p.ID_CHECK} Check: {p.CHECK_LEN} Gateway\n")
     out.append(_sig("Seq", 0, 8, "Boards") + _sig("Tag", 8, 8, "Boards")
                + _crc8_sig(p.CHECK_LEN, "Boards") + "\n")
     comments.append(f'CM_ BO_ {p.ID_CHECK} "Every board reports its back buffer (Ack kind '
-                    'BUFFER with its CRC-32).";')
+                    'BUFFER with its CRC-32): after a retransmission, or when a report is late.";')
 
     out.append(f"BO_ {p.ID_COMMIT} Commit: {p.COMMIT_LEN} Gateway\n")
     out.append(

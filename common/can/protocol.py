@@ -48,7 +48,7 @@ CLASSIC_CHUNK_BYTES = 8
 FD_CHUNK_BYTES = 64
 MIN_BITS, MAX_BITS = 4, 8  # phase depth the boards accept; 8 is the default
 
-BEGIN_LEN, CHECK_LEN, COMMIT_LEN, OUTPUT_LEN, ACK_LEN = 6, 3, 4, 3, 8
+BEGIN_LEN, CHECK_LEN, COMMIT_LEN, OUTPUT_LEN, ACK_LEN = 7, 3, 4, 3, 8
 
 
 class AckKind(IntEnum):
@@ -298,6 +298,7 @@ class Begin:
     fd: bool
     boards_x: int
     boards_y: int
+    tag: int  # request tag: each board's report of its complete back buffer echoes it
 
 
 @dataclass(frozen=True)
@@ -373,17 +374,18 @@ def _seq(seq: int) -> int:
     return seq
 
 
-def begin_frame(fmt: FrameFormat, seq: int, bits: int, tiling: Tiling) -> Frame:
-    """BEGIN: seq, bits, flags (bit0: FD chunks), boards_x, boards_y, CRC-8."""
-    flags = 1 if fmt.fd else 0
-    body = bytes([_seq(seq), check_bits(bits), flags, tiling.boards_x, tiling.boards_y])
-    return fmt.frame(ID_BEGIN, _sealed(body))
-
-
 def _tag(tag: int) -> int:
     if not 0 <= tag <= 255:
         raise ValueError(f"tag = {tag!r}: must lie in 0..255")
     return tag
+
+
+def begin_frame(fmt: FrameFormat, seq: int, bits: int, tiling: Tiling, tag: int) -> Frame:
+    """BEGIN: seq, bits, flags (bit0: FD chunks), boards_x, boards_y, tag, CRC-8."""
+    flags = 1 if fmt.fd else 0
+    body = bytes([_seq(seq), check_bits(bits), flags, tiling.boards_x, tiling.boards_y,
+                  _tag(tag)])
+    return fmt.frame(ID_BEGIN, _sealed(body))
 
 
 def check_frame(fmt: FrameFormat, seq: int, tag: int) -> Frame:
@@ -448,7 +450,7 @@ def decode_frame(frame: Frame) -> Record:
         b = _unseal(frame, "BEGIN", BEGIN_LEN)
         if b[2] & ~1:
             raise ProtocolError(f"BEGIN frame: flags = {b[2]:#x}: unknown bits")
-        return Begin(b[0], b[1], bool(b[2] & 1), b[3], b[4])
+        return Begin(b[0], b[1], bool(b[2] & 1), b[3], b[4], b[5])
     if fid == ID_CHECK:
         b = _unseal(frame, "CHECK", CHECK_LEN)
         return Check(b[0], b[1])
@@ -466,8 +468,8 @@ def decode_frame(frame: Frame) -> Record:
 
 
 class HologramFrames:
-    """The frames of one hologram: BEGIN and each board's chunks (with the CRC-32 its ACK must
-    report). Board frames are packed when first asked for, so the first board's
+    """The chunk frames of one hologram, per board, with the CRC-32 each board's ACK must
+    report. Board frames are packed when first asked for, so the first board's
     chunks can be on the wire while the others are still being packed.
 
     ``levels`` is the whole array (ny, nx)."""
@@ -477,7 +479,6 @@ class HologramFrames:
         if levels.shape != (tiling.ny, tiling.nx):
             raise ValueError(f"levels shape = {levels.shape}: expected ({tiling.ny}, {tiling.nx})")
         self.layout, self.fmt, self.seq, self.levels = layout, fmt, seq, levels
-        self.begin = begin_frame(fmt, seq, layout.bits, tiling)
         self._chunks: dict[int, list[Frame]] = {}
         self._crcs: dict[int, int] = {}
 

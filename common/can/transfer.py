@@ -1,19 +1,20 @@
 """What the gateway does to get one hologram committed on every board (docs/can-protocol.md).
 
 :class:`Sender` drives a :class:`Link` (a python-can bus in the gateway, a simulated wire in
-tests): BEGIN, every board's chunks, CHECK; it waits for one ACK per board (answering that very
-CHECK: requests carry a tag the ACKs echo) and compares each
-board's CRC-32 with the one it computed; a board that misses chunks or holds different bytes
-gets its chunks again, a board that missed BEGIN gets the whole hologram again, up to
-``max_retries`` rounds. Only when every board reports exactly the expected back buffer does it
-send COMMIT, so a partial or corrupted hologram is never committed; it then waits for every
-board to confirm the swap (repeating COMMIT, which boards treat idempotently, when a
-confirmation is missing).
+tests): BEGIN, every board's chunks; each board reports its back buffer by itself when its last
+chunk arrives (echoing BEGIN's tag), and the sender compares each board's CRC-32 with the one
+it computed. A board whose report is late gets a CHECK (requests carry tags the ACKs echo, so
+an answer to an earlier request is never taken for the current state). A board that misses
+chunks or holds different bytes gets its chunks again and a CHECK, a board that missed BEGIN
+gets the whole hologram again, up to ``max_retries`` rounds. Only when every board reports
+exactly the expected back buffer does it send COMMIT, so a partial or corrupted hologram is
+never committed; it then waits for every board to confirm the swap (repeating COMMIT, which
+boards treat idempotently, when a confirmation is missing).
 
 A hologram superseded while it is being sent is, by default, finished and committed (the next
 one follows at once): aborting would starve the array when holograms come faster than the bus
 carries them. With ``abort_superseded`` the sender stops sending chunks instead; it then
-never sends CHECK or COMMIT for it, the boards keep driving the previous hologram, and the next
+never sends COMMIT for it, the boards keep driving the previous hologram, and the next
 BEGIN discards the partial back buffers.
 
 Pacing: the sender keeps at most ``tx_window_s`` of (unstuffed) wire time queued ahead of the
@@ -25,7 +26,8 @@ rig), and on a 2-core machine the sender then often loses its CPU for 0.1 … 0.
 which the wire would idle after the short BEGIN.
 
 Timeouts follow the wire-time model: an ACK is due by the worst-case wire time of everything
-the sender has queued plus the ACK frames themselves, plus ``ack_margin_s``.
+the sender has queued plus the ACK frames themselves, plus ``ack_margin_s``; a board's own
+report, plus ``report_margin_s`` (then a CHECK asks for it).
 """
 
 from __future__ import annotations
@@ -73,6 +75,7 @@ class SenderConfig:
 
     max_retries: int = 3  # extra rounds after the first, for buffers and for the commit each
     ack_margin_s: float = 0.1  # ACK deadline beyond the worst-case wire time, s
+    report_margin_s: float = 0.01  # wait this long for boards' own reports before a CHECK, s
     tx_window_s: float = 0.003  # keep at most this much wire time queued ahead (0: no limit)
     first_burst_s: float = 0.0005  # wire time handed on as one batch at the start of a round
     abort_superseded: bool = False
@@ -80,6 +83,7 @@ class SenderConfig:
     RULES: ClassVar[dict[str, tuple[float, float]]] = {
         "max_retries": (0, 100),
         "ack_margin_s": (0.0, 10.0),
+        "report_margin_s": (0.0, 10.0),
         "tx_window_s": (0.0, 10.0),
         "first_burst_s": (0.0, 0.1),
     }
@@ -158,24 +162,31 @@ class Sender:
         self._free_lo_ns = max(now, self._free_lo_ns) + int(1e9 * lo)
         self._free_hi_ns = max(now, self._free_hi_ns) + int(1e9 * hi)
 
-    def _deadline(self) -> int:
-        """When every board's reply to the last frame sent is due at the latest."""
+    def _deadline(self, margin_s: float) -> int:
+        """When every board's reply to the last frame sent is due at the latest: the
+        worst-case wire time of everything queued and of one ACK per board, plus
+        ``margin_s``."""
         n = self.tiling.n_boards
         base = max(self.link.now_ns(), self._free_hi_ns)
-        return base + n * self._ack_hi_ns + int(1e9 * self.config.ack_margin_s)
+        return base + n * self._ack_hi_ns + int(1e9 * margin_s)
 
     def _next_tag(self) -> int:
         self._tag = (self._tag + 1) % 256
         return self._tag
 
     def _await(
-        self, kinds: tuple[p.AckKind, ...], boards: set[int], tag: int
+        self,
+        kinds: tuple[p.AckKind, ...],
+        boards: set[int],
+        tags: set[int],
+        margin_s: float | None = None,
     ) -> dict[int, tuple[p.Ack, int]]:
-        """Collect one ACK of ``kinds`` answering request ``tag`` per board in ``boards`` until
-        the deadline (REFUSED answers a BEGIN and is taken whatever its tag). Late answers to
+        """Collect one ACK of ``kinds`` answering one of the requests ``tags`` per board in
+        ``boards`` until the deadline (``margin_s`` beyond the wire time; ``ack_margin_s`` by
+        default). REFUSED answers a BEGIN and is taken whatever its tag. Late answers to
         earlier requests are counted as stray and ignored: a board's state may have changed
         since it gave them."""
-        deadline = self._deadline()
+        deadline = self._deadline(self.config.ack_margin_s if margin_s is None else margin_s)
         got: dict[int, tuple[p.Ack, int]] = {}
         while len(got) < len(boards):
             remaining = deadline - self.link.now_ns()
@@ -193,7 +204,7 @@ class Sender:
                 not isinstance(rec, p.Ack)
                 or rec.kind not in kinds
                 or rec.board not in boards
-                or (rec.tag != tag and rec.kind != p.AckKind.REFUSED)
+                or (rec.tag not in tags and rec.kind != p.AckKind.REFUSED)
             ):
                 self.stray_frames += 1
                 continue
@@ -238,15 +249,31 @@ class Sender:
     ) -> None:
         all_boards = set(range(self.tiling.n_boards))
         todo, need_begin, first = set(all_boards), True, True
+        kinds = (p.AckKind.BUFFER, p.AckKind.REFUSED)
         while True:
+            abortable = superseded if first and self.config.abort_superseded else None
+            first = False
             if need_begin:
                 todo = set(all_boards)
-            abortable = superseded if first and self.config.abort_superseded else None
-            self._send_round(holo, todo, need_begin, abortable)
-            first = False
-            tag = self._next_tag()
-            self._send(p.check_frame(self.fmt, res.seq, tag))
-            acks = self._await((p.AckKind.BUFFER, p.AckKind.REFUSED), todo, tag)
+                begin_tag = self._next_tag()
+                begin = p.begin_frame(self.fmt, res.seq, holo.layout.bits, self.tiling,
+                                      begin_tag)
+                self._send_round(holo, todo, begin, abortable)
+                # each board reports by itself when its last chunk arrives; CHECK only the
+                # boards whose report is late (a lost chunk or report, a board that missed
+                # BEGIN, or just a slow host); a late report still counts: made after this
+                # BEGIN, it describes the buffer as it stays until the next one
+                acks = self._await(kinds, todo, {begin_tag}, self.config.report_margin_s)
+                late = todo - acks.keys()
+                if late:
+                    tag = self._next_tag()
+                    self._send(p.check_frame(self.fmt, res.seq, tag))
+                    acks.update(self._await(kinds, late, {begin_tag, tag}))
+            else:
+                self._send_round(holo, todo, None, abortable)
+                tag = self._next_tag()
+                self._send(p.check_frame(self.fmt, res.seq, tag))
+                acks = self._await(kinds, todo, {tag})
             problems: dict[int, str] = {}
             need_begin = False
             for b in sorted(todo):
@@ -285,16 +312,16 @@ class Sender:
         self,
         holo: p.HologramFrames,
         boards: set[int],
-        begin: bool,
+        begin: Frame | None,
         superseded: Callable[[], bool] | None,
     ) -> None:
-        """BEGIN (if ``begin``) and the chunks of ``boards``; the first ``first_burst_s`` of wire
-        time as one batch. With ``superseded``, stop before any chunk once it says so."""
+        """``begin`` (if given) and the chunks of ``boards``; the first ``first_burst_s`` of
+        wire time as one batch. With ``superseded``, stop before any chunk once it says so."""
         chunks = itertools.chain.from_iterable(holo.chunks(b) for b in sorted(boards))
         burst_ns = self.link.now_ns() + int(1e9 * self.config.first_burst_s)
         with self.link.batch():
-            if begin:
-                self._send(holo.begin)
+            if begin is not None:
+                self._send(begin)
             for frame in chunks:
                 if superseded is not None and superseded():
                     raise _SupersededError
@@ -311,7 +338,7 @@ class Sender:
         while True:
             tag = self._next_tag()
             self._send(p.commit_frame(self.fmt, seq, enable, tag))
-            acks = self._await((p.AckKind.COMMITTED,), todo, tag)
+            acks = self._await((p.AckKind.COMMITTED,), todo, {tag})
             problems: dict[int, str] = {}
             for b in sorted(todo):
                 if b not in acks:
@@ -348,7 +375,7 @@ class Sender:
             while True:
                 tag = self._next_tag()
                 self._send(p.output_frame(self.fmt, enable, tag))
-                acks = self._await((p.AckKind.OUTPUT,), todo, tag)
+                acks = self._await((p.AckKind.OUTPUT,), todo, {tag})
                 for b, (ack, t) in acks.items():
                     if ack.enabled == enable:
                         res.commit_acks_ns[b] = t
