@@ -188,3 +188,28 @@ def test_byte_table_count_equals_the_bit_by_bit_reference(
     data = {"zeros": bytes(n), "ones": b"\xff" * n, "random": random.Random(seed).randbytes(n)}
     f = Frame(ident, data[fill], is_fd=fd, brs=fd and brs, extended=ext)
     assert w.frame_bits(f) == w.frame_bits_reference(f)
+
+
+def test_timer_slack_is_tightened_for_the_calling_thread() -> None:
+    """prctl(PR_SET_TIMERSLACK) on Linux; the value is readable back with PR_GET_TIMERSLACK."""
+    import ctypes
+    import sys
+    import threading
+
+    from common.timerslack import tighten_timer_slack
+
+    if not sys.platform.startswith("linux"):
+        assert tighten_timer_slack() is False
+        return
+    got: list[int] = []
+
+    def probe() -> None:
+        assert tighten_timer_slack(2000)
+        got.append(ctypes.CDLL(None).prctl(30, 0, 0, 0, 0))  # PR_GET_TIMERSLACK
+
+    t = threading.Thread(target=probe)
+    t.start()
+    t.join()
+    assert got == [2000]
+    with pytest.raises(ValueError, match="slack_ns = 0"):
+        tighten_timer_slack(0)

@@ -32,6 +32,7 @@ from common.can.wiretime import BusTiming
 from common.keys import Topic
 from common.rig import ConfigError
 from common.runtime import Service
+from common.timerslack import tighten_timer_slack
 
 
 @dataclass(frozen=True)
@@ -98,6 +99,8 @@ class FpgaEmulator(Service):
 
     def serve(self) -> None:
         """Receive frames, run the boards at wire time, send their ACKs, publish commits."""
+        if not tighten_timer_slack():  # frames are released at wire time: wake up on time
+            self.log.info("timer slack unchanged: frame release may be up to 50 µs later")
         while not self.stop_event.is_set():
             if self.link is None:
                 self.link = self._connect()
