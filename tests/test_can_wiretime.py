@@ -213,3 +213,32 @@ def test_timer_slack_is_tightened_for_the_calling_thread() -> None:
     assert got == [2000]
     with pytest.raises(ValueError, match="slack_ns = 0"):
         tighten_timer_slack(0)
+
+
+def test_bus_clock_arbitrates_by_identifier_and_idles_until_the_next_offer() -> None:
+    """One frame at a time; when the wire frees, the lowest identifier offered by then wins
+    (bitwise arbitration), whatever the order of the offers; an idle wire starts a frame at
+    the moment it is offered."""
+    from common.can.busclock import BusClock
+
+    timing = w.BusTiming(500_000)
+    clock = BusClock(timing)
+    chunk_a, chunk_b = Frame(0x100, bytes(8)), Frame(0x101, bytes(8))
+    ack = Frame(0x082, bytes(8))
+    t_chunk = w.frame_time_s(chunk_a, timing)
+    clock.offer(0.0, chunk_a)
+    clock.offer(0.0, chunk_b)
+    first = clock.start_next()
+    assert (first.frame, first.start_s, first.end_s) == (chunk_a, 0.0, t_chunk)
+    clock.offer(first.end_s / 2, ack, "board 2")  # offered while chunk_a is on the wire
+    second = clock.start_next()  # ... wins against chunk_b, which waited longer
+    assert (second.frame, second.origin, second.start_s) == (ack, "board 2", t_chunk)
+    third = clock.start_next()
+    assert third.frame == chunk_b and third.start_s == second.end_s
+    assert clock.next_start() is None and clock.waiting == 0
+    clock.offer(1.0, chunk_a)  # the wire idled meanwhile: starts at its offer
+    assert clock.start_next().start_s == 1.0
+    assert clock.frames == 4
+    assert clock.busy_s == pytest.approx(3 * t_chunk + w.frame_time_s(ack, timing))
+    with pytest.raises(RuntimeError, match="no frame is waiting"):
+        clock.start_next()

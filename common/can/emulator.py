@@ -1,10 +1,12 @@
-"""The FPGA emulator's core: every board of the tiling on one simulated wire, with faults.
+"""The FPGA emulator's core: every board of the tiling on one simulated bus, with faults.
 
 Time is passed in (seconds on any monotonic clock), so the same core runs in the emulator
 process against the wall clock and in-process against a virtual clock
-(:class:`common.can.simbus.SimulatedLink`). A frame from the gateway is delivered when the
-wire would have delivered it (:class:`~common.can.busclock.BusClock`); each board's ACK is
-put on the same wire when the board answers and handed back when that wire delivers it.
+(:class:`common.can.simbus.SimulatedLink`). A frame from the gateway is offered to the bus at
+its stamp and each board's ACK when the board answers; the bus
+(:class:`~common.can.busclock.BusClock`) transmits one at a time, lowest identifier first, and
+each frame reaches the boards (or, for ACKs, is handed back to the gateway) when its
+transmission ends.
 """
 
 from __future__ import annotations
@@ -80,43 +82,48 @@ class EmulatorCore:
         self.boards = [Board(tiling, i) for i in range(tiling.n_boards)]
         self.live = [b for b in self.boards if b.index not in self.faults.dead]
         self.counters = EmulatorCounters()
-        self._events: list[tuple[float, int, str, Frame]] = []
+        self._events: list[tuple[float, int, str, Frame]] = []  # deliveries, by end time
         self._order = itertools.count()
 
     # -- input ----------------------------------------------------------------------------
     def receive(self, frame: Frame, t_s: float) -> None:
-        """The gateway put ``frame`` on the bus at ``t_s``."""
+        """The gateway handed ``frame`` to the bus at ``t_s``."""
         self.counters.rx += 1
-        delivered = self.clock.deliver(t_s, frame)
-        seen = self.faults.on_wire(frame)
-        if seen is not None:
-            self._push(delivered, "rx", seen)
+        self.clock.offer(t_s, frame, "rx")
 
     def _push(self, t_s: float, kind: str, frame: Frame) -> None:
         heapq.heappush(self._events, (t_s, next(self._order), kind, frame))
 
     def next_time(self) -> float | None:
-        """When the next internal event is due (None: idle)."""
-        return self._events[0][0] if self._events else None
+        """When the next delivery or transmission start is due (None: idle)."""
+        times = [t for t in (self._events[0][0] if self._events else None,
+                             self.clock.next_start()) if t is not None]
+        return min(times) if times else None
 
     # -- time passes ------------------------------------------------------------------------
     def advance(self, t_s: float) -> list[Transmit | ArrayEvent]:
-        """Run every event due at or before ``t_s``; return ACKs to send and state changes."""
+        """Run every delivery and transmission due at or before ``t_s``, in time order (a
+        delivery before a start at the same moment: the frame just delivered frees the wire,
+        and the ACKs it causes compete for it); return ACKs to send and state changes."""
         out: list[Transmit | ArrayEvent] = []
-        while self._events and self._events[0][0] <= t_s:
-            t, _, kind, frame = heapq.heappop(self._events)
-            self.counters.late_max_s = max(self.counters.late_max_s, t_s - t)
-            if kind == "rx":
-                self._deliver(t, frame, out)
-            elif kind == "ack":
-                delivered = self.clock.deliver(t, frame)
-                seen = self.faults.on_wire(frame)
+        while True:
+            t_ev = self._events[0][0] if self._events else None
+            t_tx = self.clock.next_start()
+            if t_ev is not None and t_ev <= t_s and (t_tx is None or t_ev <= t_tx):
+                t, _, kind, frame = heapq.heappop(self._events)
+                self.counters.late_max_s = max(self.counters.late_max_s, t_s - t)
+                if kind == "rx":
+                    self._deliver(t, frame, out)
+                else:  # "tx": a board's ACK reached the gateway's end of the bus
+                    self.counters.acks += 1
+                    out.append(Transmit(t, frame))
+            elif t_tx is not None and t_tx <= t_s:
+                tx = self.clock.start_next()
+                seen = self.faults.on_wire(tx.frame)  # lost or damaged on the wire
                 if seen is not None:
-                    self._push(delivered, "tx", seen)
-            else:  # "tx"
-                self.counters.acks += 1
-                out.append(Transmit(t, frame))
-        return out
+                    self._push(tx.end_s, tx.origin, seen)
+            else:
+                return out
 
     def _deliver(self, t: float, frame: Frame, out: list[Transmit | ArrayEvent]) -> None:
         try:
@@ -129,7 +136,7 @@ class EmulatorCore:
             ack = board.handle(rec)
             if ack is not None:
                 ready = t + self.faults.reply_delay_s(board.index)
-                self._push(ready, "ack", p.ack_frame(self.fmt, ack))
+                self.clock.offer(ready, p.ack_frame(self.fmt, ack), "tx")
         if isinstance(rec, p.Commit | p.Output):
             after = [(b.front_seq, b.committed_once, b.enabled) for b in self.live]
             switched = sum(1 for x, y in zip(before, after) if x != y)
