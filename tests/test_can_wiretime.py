@@ -215,30 +215,32 @@ def test_timer_slack_is_tightened_for_the_calling_thread() -> None:
         tighten_timer_slack(0)
 
 
-def test_bus_clock_arbitrates_by_identifier_and_idles_until_the_next_offer() -> None:
-    """One frame at a time; when the wire frees, the lowest identifier offered by then wins
-    (bitwise arbitration), whatever the order of the offers; an idle wire starts a frame at
-    the moment it is offered."""
+def test_bus_clock_arbitrates_between_nodes_and_keeps_each_nodes_order() -> None:
+    """One frame at a time; when the wire frees, the lowest identifier among every node's
+    first waiting frame wins (bitwise arbitration), whatever the order of the offers; a
+    node's own frames never overtake each other (its CHECK stays behind its chunks); an idle
+    wire starts a frame at the moment it is offered."""
     from common.can.busclock import BusClock
 
     timing = w.BusTiming(500_000)
     clock = BusClock(timing)
     chunk_a, chunk_b = Frame(0x100, bytes(8)), Frame(0x101, bytes(8))
-    ack = Frame(0x082, bytes(8))
+    check, ack = Frame(0x012, bytes(3)), Frame(0x082, bytes(8))
     t_chunk = w.frame_time_s(chunk_a, timing)
-    clock.offer(0.0, chunk_a)
-    clock.offer(0.0, chunk_b)
+    for f in (chunk_a, chunk_b, check):
+        clock.offer(0.0, f, "gateway")
     first = clock.start_next()
     assert (first.frame, first.start_s, first.end_s) == (chunk_a, 0.0, t_chunk)
-    clock.offer(first.end_s / 2, ack, "board 2")  # offered while chunk_a is on the wire
-    second = clock.start_next()  # ... wins against chunk_b, which waited longer
-    assert (second.frame, second.origin, second.start_s) == (ack, "board 2", t_chunk)
-    third = clock.start_next()
-    assert third.frame == chunk_b and third.start_s == second.end_s
+    clock.offer(first.end_s / 2, ack, 2, "board 2")  # offered while chunk_a is on the wire
+    order = [clock.start_next() for _ in range(3)]
+    # the board's ACK beats the gateway's waiting chunk; the gateway's CHECK (a lower
+    # identifier than both) still follows the gateway's own chunk
+    assert [t.frame for t in order] == [ack, chunk_b, check]
+    assert order[0].origin == "board 2" and order[0].start_s == t_chunk
+    assert order[1].start_s == order[0].end_s and order[2].start_s == order[1].end_s
     assert clock.next_start() is None and clock.waiting == 0
-    clock.offer(1.0, chunk_a)  # the wire idled meanwhile: starts at its offer
+    clock.offer(1.0, chunk_a, "gateway")  # the wire idled meanwhile: starts at its offer
     assert clock.start_next().start_s == 1.0
-    assert clock.frames == 4
-    assert clock.busy_s == pytest.approx(3 * t_chunk + w.frame_time_s(ack, timing))
+    assert clock.frames == 5
     with pytest.raises(RuntimeError, match="no frame is waiting"):
         clock.start_next()

@@ -4,7 +4,8 @@ Time is passed in (seconds on any monotonic clock), so the same core runs in the
 process against the wall clock and in-process against a virtual clock
 (:class:`common.can.simbus.SimulatedLink`). A frame from the gateway is offered to the bus at
 its stamp and each board's ACK when the board answers; the bus
-(:class:`~common.can.busclock.BusClock`) transmits one at a time, lowest identifier first, and
+(:class:`~common.can.busclock.BusClock`) transmits one at a time, each node's frames in order,
+the lowest identifier first between nodes, and
 each frame reaches the boards (or, for ACKs, is handed back to the gateway) when its
 transmission ends.
 """
@@ -89,7 +90,7 @@ class EmulatorCore:
     def receive(self, frame: Frame, t_s: float) -> None:
         """The gateway handed ``frame`` to the bus at ``t_s``."""
         self.counters.rx += 1
-        self.clock.offer(t_s, frame, "rx")
+        self.clock.offer(t_s, frame, "gateway", "rx")
 
     def _push(self, t_s: float, kind: str, frame: Frame) -> None:
         heapq.heappush(self._events, (t_s, next(self._order), kind, frame))
@@ -136,7 +137,7 @@ class EmulatorCore:
             ack = board.handle(rec)
             if ack is not None:
                 ready = t + self.faults.reply_delay_s(board.index)
-                self.clock.offer(ready, p.ack_frame(self.fmt, ack), "tx")
+                self.clock.offer(ready, p.ack_frame(self.fmt, ack), board.index, "tx")
         if isinstance(rec, p.Commit | p.Output):
             after = [(b.front_seq, b.committed_once, b.enabled) for b in self.live]
             switched = sum(1 for x, y in zip(before, after) if x != y)

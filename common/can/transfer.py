@@ -33,7 +33,7 @@ report, plus ``report_margin_s`` (then a CHECK asks for it).
 from __future__ import annotations
 
 import itertools
-from collections.abc import Callable
+from collections.abc import Callable, Generator
 from contextlib import AbstractContextManager
 from dataclasses import dataclass, field
 from typing import ClassVar, Protocol
@@ -106,6 +106,15 @@ class TransferResult:
     superseded: bool = False
     error: str = ""
     notes: list[str] = field(default_factory=list)  # why each retry was needed
+
+
+def finish(transfer: Generator[None, None, TransferResult]) -> TransferResult:
+    """Run a :meth:`Sender.transfer` (started or not) to its end; its result."""
+    while True:
+        try:
+            next(transfer)
+        except StopIteration as stop:
+            return stop.value
 
 
 class _FailedError(Exception):
@@ -220,6 +229,20 @@ class Sender:
         superseded: Callable[[], bool] | None = None,
     ) -> TransferResult:
         """Send ``levels`` (ny, nx) at ``bits`` and commit it with outputs ``enable``d."""
+        return finish(self.transfer(levels, bits, enable, superseded))
+
+    def transfer(
+        self,
+        levels: np.ndarray,
+        bits: int,
+        enable: bool = True,
+        superseded: Callable[[], bool] | None = None,
+    ) -> Generator[None, None, TransferResult]:
+        """:meth:`apply` in two steps: the first ``next()`` sends BEGIN and the first burst
+        and returns; running the generator to its end (:func:`finish`) sends the rest and
+        returns the result. The gateway sends the first burst from the thread that received
+        the hologram and the rest from its CAN thread; only one thread may drive it at a
+        time."""
         layout = self.layout(bits)
         self.seq = (self.seq + 1) % 256
         seq = self.seq
@@ -228,7 +251,7 @@ class Sender:
         first_frames = self.frames_sent
         res.t_start_ns = self.link.now_ns()
         try:
-            self._buffers(res, holo, superseded)
+            yield from self._buffers(res, holo, superseded)
             self._commit(res, seq, enable, holo)
             res.ok = True
         except _SupersededError:
@@ -246,10 +269,13 @@ class Sender:
         res: TransferResult,
         holo: p.HologramFrames,
         superseded: Callable[[], bool] | None,
-    ) -> None:
+    ) -> Generator[None, None, None]:
+        """Every board's back buffer filled and confirmed; pauses once, after the first
+        burst."""
         all_boards = set(range(self.tiling.n_boards))
         todo, need_begin, first = set(all_boards), True, True
         kinds = (p.AckKind.BUFFER, p.AckKind.REFUSED)
+        first_round = True
         while True:
             abortable = superseded if first and self.config.abort_superseded else None
             first = False
@@ -258,7 +284,8 @@ class Sender:
                 begin_tag = self._next_tag()
                 begin = p.begin_frame(self.fmt, res.seq, holo.layout.bits, self.tiling,
                                       begin_tag)
-                self._send_round(holo, todo, begin, abortable)
+                yield from self._send_round(holo, todo, begin, abortable, pause=first_round)
+                first_round = False
                 # each board reports by itself when its last chunk arrives; CHECK only the
                 # boards whose report is late (a lost chunk or report, a board that missed
                 # BEGIN, or just a slow host); a late report still counts: made after this
@@ -270,7 +297,7 @@ class Sender:
                     self._send(p.check_frame(self.fmt, res.seq, tag))
                     acks.update(self._await(kinds, late, {begin_tag, tag}))
             else:
-                self._send_round(holo, todo, None, abortable)
+                yield from self._send_round(holo, todo, None, abortable, pause=False)
                 tag = self._next_tag()
                 self._send(p.check_frame(self.fmt, res.seq, tag))
                 acks = self._await(kinds, todo, {tag})
@@ -314,9 +341,11 @@ class Sender:
         boards: set[int],
         begin: Frame | None,
         superseded: Callable[[], bool] | None,
-    ) -> None:
+        pause: bool,
+    ) -> Generator[None, None, None]:
         """``begin`` (if given) and the chunks of ``boards``; the first ``first_burst_s`` of
-        wire time as one batch. With ``superseded``, stop before any chunk once it says so."""
+        wire time as one batch, then (with ``pause``) one yield, then the rest. With
+        ``superseded``, stop before any chunk once it says so."""
         chunks = itertools.chain.from_iterable(holo.chunks(b) for b in sorted(boards))
         burst_ns = self.link.now_ns() + int(1e9 * self.config.first_burst_s)
         with self.link.batch():
@@ -328,6 +357,8 @@ class Sender:
                 self._send(frame)
                 if self._free_lo_ns >= burst_ns:
                     break
+        if pause:
+            yield
         for frame in chunks:
             if superseded is not None and superseded():
                 raise _SupersededError
