@@ -11,6 +11,11 @@ Latest wins: a hologram that arrives while another is being sent waits in a one-
 newer one replaces it (counted ``dropped_stale``). The one being sent is finished and committed
 unless ``sender.abort_superseded`` is set (see :mod:`common.can.transfer`).
 
+When the sender is idle, the thread that received the hologram sends BEGIN and the first burst
+itself (``start_on_receive``) and leaves the rest to the CAN thread: handing a hologram to a
+sleeping thread costs 0.1 … 0.25 ms on a 2-core machine (its wake-up, then the GIL), and the
+wire would wait for it; with the burst on the wire, the CAN thread wakes while it is busy.
+
 Refused (counted ``refused``, never fatal): messages that do not decode, and holograms whose
 shape is not the rig's (ny, nx), whose depth is outside 4..8 bits or whose levels exceed it.
 Bus errors, ENOBUFS and boards that do not answer give a failed ``Applied`` and ``last_error``
@@ -26,7 +31,7 @@ from __future__ import annotations
 import sys
 import threading
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Generator
 from dataclasses import dataclass, field
 from typing import Any, ClassVar
 
@@ -35,7 +40,7 @@ import numpy as np
 from common import messages as m
 from common.can import protocol as p
 from common.can.bus import BusConfig, BusLink, open_bus
-from common.can.transfer import Sender, SenderConfig, TransferResult
+from common.can.transfer import Sender, SenderConfig, TransferResult, finish
 from common.can.wiretime import BusTiming
 from common.keys import Topic
 from common.rig import ConfigError
@@ -61,9 +66,71 @@ class GatewayConfig:
     sender: SenderConfig = field(default_factory=SenderConfig)
     watchdog: WatchdogConfig = field(default_factory=WatchdogConfig)
     brs: bool = True  # CAN FD frames switch to the data bit rate (only with rig.can.fd)
+    start_on_receive: bool = True  # the receiving thread sends the first burst (idle sender)
 
 
-_OFF = object()  # slot item: the watchdog asks to switch the outputs off
+_OFF = object()  # work item: the watchdog asks to switch the outputs off
+
+
+class _Work:
+    """What the CAN thread does next, and whether the sender is in use.
+
+    ``started``: a transfer a receiving thread began (always finished, never replaced);
+    ``pending``: the newest hologram (or switch-off) waiting, replaced by a newer one.
+    ``busy``: a thread drives the sender (the CAN thread, or a receiving thread sending a
+    first burst); whoever sets it drives the sender until it clears it or hands over."""
+
+    def __init__(self, on_drop: Callable[[], None]) -> None:
+        self.cond = threading.Condition()
+        self.started: tuple[Generator[None, None, TransferResult], m.Hologram, int] | None = None
+        self.pending: Any = None
+        self.busy = False
+        self._on_drop = on_drop
+
+    def put(self, item: Any) -> None:
+        with self.cond:
+            if self.pending is not None:
+                self._on_drop()
+            self.pending = item
+            self.cond.notify()
+
+    def claim_idle(self) -> bool:
+        """Take the sender if nobody uses it and nothing waits; a pending item is then
+        obsolete (a newer hologram is here) and dropped."""
+        with self.cond:
+            if self.busy or self.started is not None:
+                return False
+            if self.pending is not None:
+                self._on_drop()
+                self.pending = None
+            self.busy = True
+            return True
+
+    def hand_over(self, started: tuple[Generator[None, None, TransferResult], m.Hologram, int],
+                  ) -> None:
+        with self.cond:
+            self.started = started
+            self.cond.notify()
+
+    def take(self, timeout: float) -> Any:
+        """The next item for the CAN thread (it then holds the sender), or None."""
+        with self.cond:
+            if self.started is None and (self.pending is None or self.busy):
+                self.cond.wait(timeout)
+            if self.started is not None:
+                item, self.started = ("started", self.started), None
+                self.busy = True
+                return item
+            if self.pending is not None and not self.busy:
+                item, self.pending = self.pending, None
+                self.busy = True
+                return item
+            return None
+
+    def release(self) -> None:
+        with self.cond:
+            self.busy = False
+            self.cond.notify()
 
 
 class Gateway(Service):
@@ -92,7 +159,7 @@ class Gateway(Service):
         self.link: BusLink | None = None
         self.sender: Sender | None = None
         self.applied_pub = self.publisher("gateway", Topic.APPLIED)
-        self.slot = self.latest_slot(on_drop=lambda: self.count("dropped_stale.phases"))
+        self.work = _Work(on_drop=lambda: self.count("dropped_stale.phases"))
         self._arrivals = 0
         self._arrival_lock = threading.Lock()
         self.last_activity = time.monotonic()
@@ -129,7 +196,28 @@ class Gateway(Service):
         rx_ns = time.time_ns()
         with self._arrival_lock:
             self._arrivals += 1
-        self.slot.put((holo, rx_ns))
+        if (self.cfg.start_on_receive and holo.enabled and self.sender is not None
+                and self.work.claim_idle()):
+            self.start(holo, rx_ns)
+        else:
+            self.work.put((holo, rx_ns))
+
+    def start(self, holo: m.Hologram, rx_ns: int) -> None:
+        """On the receiving thread, holding the sender: BEGIN and the first burst, then hand
+        the transfer to the CAN thread."""
+        assert self.sender is not None
+        transfer = self.sender.transfer(np.asarray(holo.levels), holo.bits, True,
+                                        self._superseded_check())
+        try:
+            next(transfer)
+        except StopIteration:
+            pass  # done already (it failed at once): the CAN thread collects the result
+        except Exception as exc:  # a bug must neither stop the gateway nor keep the sender
+            self.work.release()
+            self.log.exception("starting a transfer failed")
+            self.error(f"sending failed: {type(exc).__name__}: {exc}", counter="worker_errors")
+            return
+        self.work.hand_over((transfer, holo, rx_ns))
 
     def on_heartbeat(self, beat: m.Heartbeat) -> None:
         self._activity()
@@ -154,7 +242,7 @@ class Gateway(Service):
                    f"{'holding the last hologram' if wd.action == 'hold' else 'array off'}",
                    counter="watchdog")
         if wd.action == "off" and self.committed_any:
-            self.slot.put(_OFF)
+            self.work.put(_OFF)
 
     # -- the sender thread ---------------------------------------------------------------------
     def _connect(self) -> bool:
@@ -176,17 +264,22 @@ class Gateway(Service):
             if self.sender is None and not self._connect():
                 self.stop_event.wait(0.5)
                 continue
-            ok, item = self.slot.take(timeout=0.2)
-            if not ok:
+            item = self.work.take(timeout=0.2)
+            if item is None:
                 continue
             try:
                 if item is _OFF:
                     self.switch_off()
+                elif isinstance(item, tuple) and item[0] == "started":
+                    transfer, holo, rx_ns = item[1]
+                    self.report(finish(transfer), holo, rx_ns)
                 else:
                     self.send(*item)
             except Exception as exc:  # keep serving: a bug must not stop the gateway
                 self.log.exception("sending failed")
                 self.error(f"sending failed: {type(exc).__name__}: {exc}", counter="worker_errors")
+            finally:
+                self.work.release()
 
     def _superseded_check(self) -> Callable[[], bool]:
         with self._arrival_lock:
