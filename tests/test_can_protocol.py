@@ -278,3 +278,22 @@ def test_a_round_starts_with_one_batch_of_first_burst_wire_time(fd: bool) -> Non
                                                tag=1)
     lo = [frame_time_bounds_s(f, TIMING)[0] for f in burst]
     assert sum(lo) >= sender.config.first_burst_s > sum(lo[:-1])
+
+
+def test_the_next_begin_is_prepared_and_used_only_when_it_fits() -> None:
+    """After a transfer the sender builds the next BEGIN ahead (same depth, next seq and tag);
+    a transfer at another depth, or after an output switch took a tag, builds its own."""
+    tiling = p.Tiling(50, 50, 2, 2)
+    fmt = p.FrameFormat(fd=True)
+    link = RecordingLink(EmulatorCore(tiling, TIMING, fmt))
+    sender = Sender(link, tiling, fmt, TIMING)
+    levels = np.zeros((50, 50), np.uint16)
+    for bits in (8, 8, 5):
+        assert sender.apply(levels, bits).ok
+    assert sender.set_output(True).ok
+    assert sender.apply(levels, 5).ok
+    begins = [p.decode_frame(f) for _, f in link.log if f.arbitration_id == p.ID_BEGIN]
+    assert [(b.seq, b.bits) for b in begins] == [(1, 8), (2, 8), (3, 5), (4, 5)]
+    tags = [b.tag for b in begins]
+    assert len(set(tags)) == 4  # every BEGIN has its own request tag
+    assert sender._prepared_begin is not None and sender._prepared_begin[0][:2] == (5, 5)

@@ -136,6 +136,7 @@ class BusLink:
         self.bus = bus
         self.cfg = cfg
         self.send_retries_used = 0
+        self._prepared: tuple[Frame, can.Message] | None = None
         self.error_frames = 0
         self.recv_errors = 0
 
@@ -145,9 +146,17 @@ class BusLink:
     def sleep(self, seconds: float) -> None:
         time.sleep(max(0.0, seconds))
 
+    def prepare(self, frame: Frame) -> None:
+        """Convert ``frame`` now, ahead of its :meth:`send` (one frame is kept)."""
+        self._prepared = (frame, to_message(frame))
+
     def send(self, frame: Frame) -> None:
         """Send ``frame``, stamped with the wall clock as it is handed to the bus."""
-        msg = to_message(frame)
+        ready = self._prepared
+        if ready is not None and ready[0] == frame:
+            msg, self._prepared = ready[1], None
+        else:
+            msg = to_message(frame)
         wait = self.cfg.send_retry_wait_s
         for attempt in range(self.cfg.send_retries + 1):
             try:

@@ -149,9 +149,12 @@ class Sender:
         self._free_lo_ns = 0  # earliest end of what is queued on the wire (no stuffing)
         self._free_hi_ns = 0  # latest end of what is queued on the wire (worst stuffing)
         self._layouts: dict[int, p.Layout] = {}
+        self._bounds_cache: dict[tuple[bool, bool, bool, int], tuple[float, float]] = {}
+        self._prepared_begin: tuple[tuple[int, int, int], Frame] | None = None
         self._ack_hi_ns = int(
             1e9 * frame_time_bounds_s(self.fmt.frame(p.ACK_BASE, bytes(p.ACK_LEN)), timing)[1]
         )
+        self._prepare_begin(p.MAX_BITS)
 
     def layout(self, bits: int) -> p.Layout:
         if bits not in self._layouts:
@@ -167,9 +170,38 @@ class Sender:
             now = self.link.now_ns()
         self.link.send(frame)
         self.frames_sent += 1
-        lo, hi = frame_time_bounds_s(frame, self.timing)
+        lo, hi = self._bounds(frame)
         self._free_lo_ns = max(now, self._free_lo_ns) + int(1e9 * lo)
         self._free_hi_ns = max(now, self._free_hi_ns) + int(1e9 * hi)
+
+    def _bounds(self, frame: Frame) -> tuple[float, float]:
+        """:func:`frame_time_bounds_s`, remembered per frame format and length (all it
+        depends on)."""
+        key = (frame.is_fd, frame.brs, frame.extended, len(frame.data))
+        got = self._bounds_cache.get(key)
+        if got is None:
+            got = self._bounds_cache[key] = frame_time_bounds_s(frame, self.timing)
+        return got
+
+    def _begin_frame(self, seq: int, bits: int, tag: int) -> Frame:
+        """BEGIN for ``seq``, ``bits``, ``tag``: the one prepared after the last transfer
+        when it fits (the next hologram usually has the same depth), else built now."""
+        ready = self._prepared_begin
+        if ready is not None and ready[0] == (seq, bits, tag):
+            return ready[1]
+        return p.begin_frame(self.fmt, seq, bits, self.tiling, tag)
+
+    def _prepare_begin(self, bits: int) -> None:
+        """Build the next transfer's BEGIN now, while the bus is idle: the first frame after
+        a pause is the one that pays for cold caches (its construction took 0.1 ms after
+        20 ms of idling, against 10 µs warm), and the wire waits for it."""
+        seq, tag = (self.seq + 1) % 256, (self._tag + 1) % 256
+        frame = p.begin_frame(self.fmt, seq, bits, self.tiling, tag)
+        self._prepared_begin = ((seq, bits, tag), frame)
+        self._bounds(frame)
+        prepare = getattr(self.link, "prepare", None)
+        if prepare is not None:
+            prepare(frame)
 
     def _deadline(self, margin_s: float) -> int:
         """When every board's reply to the last frame sent is due at the latest: the
@@ -262,6 +294,7 @@ class Sender:
         except LinkError as exc:
             res.error = f"hologram seq {seq}: bus error: {exc}"
         res.frames = self.frames_sent - first_frames
+        self._prepare_begin(bits)
         return res
 
     def _buffers(
@@ -282,8 +315,7 @@ class Sender:
             if need_begin:
                 todo = set(all_boards)
                 begin_tag = self._next_tag()
-                begin = p.begin_frame(self.fmt, res.seq, holo.layout.bits, self.tiling,
-                                      begin_tag)
+                begin = self._begin_frame(res.seq, holo.layout.bits, begin_tag)
                 yield from self._send_round(holo, todo, begin, abortable, pause=first_round)
                 first_round = False
                 # each board reports by itself when its last chunk arrives; CHECK only the
