@@ -4,8 +4,9 @@ For classic 500 kbit/s at 8 and 4 bits and CAN FD 500 kbit/s / 2 Mbit/s at 8 bit
 paper's rig (50 × 50 elements, 2 × 2 boards), with single-focus holograms (Eq. 3):
 
 - model: the wire-time model (common/can/wiretime.py) of the exact frames of each hologram,
-  BEGIN → chunks → CHECK → 4 ACKs → COMMIT delivered, from the in-process simulated wire; and
-  the model's cycle (+ the 4 commit ACKs) as POH/s;
+  BEGIN → chunks with each board's report → COMMIT delivered, on the in-process simulated bus
+  (the emulator's own core, arbitration included, with an infinitely fast host); and the
+  model's cycle (+ the 4 commit ACKs) as POH/s;
 - measured hologram-to-commit through the real processes (router, python-can-remote server,
   gateway, FPGA emulator): from the gateway receiving the hologram (its ``gateway`` trace
   stamp) to the emulator's commit (``ArrayState.commit_ns``), median and p90 over the runs;
@@ -17,7 +18,9 @@ Baseline measured in the same run: the same gateway without transmit pacing
 straightforward way), and the naive estimate payload bits / bit rate.
 
 Goals: measured within 5 % of the model; classic 8-bit ≤ 90 ms and ≥ 11 POH/s; classic 4-bit
-≤ 45 ms; FD ≤ 17 ms and ≥ 50 POH/s.
+≤ 45 ms; FD ≤ 17 ms and ≥ 50 POH/s. Each hologram is sent 20 ms after the previous commit, as
+in the loop (trap commands come at most at the camera's 15 FPS): every one starts on a host
+that has just idled, which on a VM costs the first 0.1-0.3 ms (cold caches, sleeping vCPUs).
 """
 
 from __future__ import annotations
@@ -237,7 +240,7 @@ def print_table(rows: list[dict[str, Any]]) -> None:
 def main(argv: list[str]) -> int:
     ap = argparse.ArgumentParser(prog="python -m tools.bench can", description=__doc__)
     ap.add_argument("--json", help="write the figures here")
-    ap.add_argument("--holograms", type=int, default=20, help="closed-loop runs per case")
+    ap.add_argument("--holograms", type=int, default=100, help="closed-loop runs per case")
     ap.add_argument("--seconds", type=float, default=3.0, help="sustained-rate window")
     ap.add_argument("--case", action="append", help="only these cases (by name prefix)")
     args = ap.parse_args(argv)
