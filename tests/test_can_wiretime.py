@@ -196,7 +196,7 @@ def test_timer_slack_is_tightened_for_the_calling_thread() -> None:
     import sys
     import threading
 
-    from common.timerslack import tighten_timer_slack
+    from services.fpga_emulator.timerslack import tighten_timer_slack
 
     if not sys.platform.startswith("linux"):
         assert tighten_timer_slack() is False

@@ -32,7 +32,7 @@ from common.can.wiretime import BusTiming
 from common.keys import Topic
 from common.rig import ConfigError
 from common.runtime import Service
-from common.timerslack import tighten_timer_slack
+from services.fpga_emulator.timerslack import tighten_timer_slack
 
 
 @dataclass(frozen=True)
