@@ -4,6 +4,7 @@
 from __future__ import annotations
 
 import math
+import sys
 import time
 from pathlib import Path
 
@@ -19,7 +20,6 @@ from common.keys import Keys, Topic
 from common.rig import load_rig
 from tests.harness import RigProcesses
 from tools.recording_rerun import BridgeConfig, RerunBridge, phase_image, slice_grids
-from tools.viz import VizProcess
 
 RIG = load_rig()
 K = Keys(RIG.name)
@@ -178,10 +178,9 @@ def test_viz_process_saves_the_expected_entities(tmp_path: Path) -> None:
     out = tmp_path / "live.rrd"
     msgs = loop_messages(5, time.time_ns())
     with RigProcesses() as rig:
-        viz = VizProcess(out, rig.endpoint, ["--set", "slice_period_s=0.0",
-                                             "--set", "slice_points=24",
-                                             "--set", "status_period_s=0.2"],
-                         log_path=tmp_path / "viz.log").start()
+        viz = rig.spawn("viz", [sys.executable, "-m", "tools.viz", "--save", str(out),
+                                "--connect", rig.endpoint, "--set", "slice_period_s=0.0",
+                                "--set", "slice_points=24", "--set", "status_period_s=0.2"])
         try:
             rig.wait_alive("viz")
             rig.wait_subscribers(K.topic("hologram", Topic.PHASES))
@@ -206,9 +205,10 @@ def test_viz_process_saves_the_expected_entities(tmp_path: Path) -> None:
                 time.sleep(0.05)
             time.sleep(1.0)  # let status polls (every 0.2 s) see it
         finally:
-            assert viz.stop() == 0
-    log = (tmp_path / "viz.log").read_text()
-    assert "recording flushed" in log
+            rc = viz.stop()  # SIGTERM: the bridge flushes its recording and exits 0
+        log = viz.log()
+    assert rc == 0, log
+    assert out.is_file() and "recording flushed" in log
     rows = entities(out)
     r = K.root
     for cam in "HV":

@@ -10,16 +10,14 @@ through latest-wins slots (one per camera), full camera frames are never subscri
 slices are rate-limited (``--set slice_period_s=...``), and every service's status is polled
 every ``status_period_s``. SIGTERM/SIGINT flush the recording and exit 0.
 
-For a demo script: :class:`VizProcess` starts the bridge as a subprocess with ``--save`` and
-stops it with SIGTERM, checking that it flushed and exited cleanly. The bridge itself
-(:class:`RerunBridge`) has no Zenoh of its own and can be fed messages in-process.
+Scripts start it as a subprocess through :mod:`tools.rigctl` (the demo does) and stop it with
+SIGTERM. The bridge itself (:class:`RerunBridge`) has no Zenoh of its own and can be fed
+messages in-process.
 """
 
 from __future__ import annotations
 
 import argparse
-import signal
-import subprocess
 import sys
 import threading
 import time
@@ -169,55 +167,6 @@ class VizService(Service):
         self.rec.disconnect()
         self.log.info("recording flushed (%d entities, %d logs)", len(self.bridge.logged),
                       sum(self.bridge.logged.values()))
-
-
-class VizProcess:
-    """The bridge as a subprocess writing ``save`` (for demo scripts).
-
-    ``start()`` launches ``python -m tools.viz --save FILE --connect EP``; ``stop()`` sends
-    SIGTERM, waits, and raises if the bridge did not exit 0 or left no file. Use the rig's
-    liveliness (``acoustrap/<rig>/alive/viz/main``) to know it is up.
-    """
-
-    def __init__(self, save: str | Path, connect: str, extra: list[str] | None = None,
-                 log_path: str | Path | None = None) -> None:
-        self.save = Path(save)
-        self.argv = [sys.executable, "-m", "tools.viz", "--save", str(self.save),
-                     "--connect", connect, *(extra or [])]
-        self.log_path = Path(log_path) if log_path else self.save.with_suffix(".viz.log")
-        self.popen: subprocess.Popen | None = None
-
-    def start(self) -> VizProcess:
-        with open(self.log_path, "wb") as log:
-            self.popen = subprocess.Popen(self.argv, cwd=REPO, stdout=log,
-                                          stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL)
-        return self
-
-    def stop(self, timeout: float = 20.0) -> int:
-        """SIGTERM, wait for the flush; raises RuntimeError on a bad exit or a missing file."""
-        if self.popen is None:
-            raise RuntimeError("VizProcess.stop() before start()")
-        if self.popen.poll() is None:
-            self.popen.send_signal(signal.SIGTERM)
-            try:
-                self.popen.wait(timeout)
-            except subprocess.TimeoutExpired:
-                self.popen.kill()
-                self.popen.wait(5)
-                raise RuntimeError(f"tools.viz did not stop within {timeout} s; killed") from None
-        rc = self.popen.returncode
-        if rc != 0 or not self.save.is_file():
-            log = self.log_path.read_text(errors="replace")[-2000:]
-            raise RuntimeError(f"tools.viz exited {rc}, file {self.save} "
-                               f"{'present' if self.save.is_file() else 'missing'}:\n{log}")
-        return rc
-
-    def __enter__(self) -> VizProcess:
-        return self.start()
-
-    def __exit__(self, *exc: object) -> None:
-        if self.popen is not None and self.popen.poll() is None:
-            self.stop()
 
 
 def main(argv: list[str] | None = None) -> int:
