@@ -249,3 +249,26 @@ def test_remote_link_keeps_the_senders_stamps_and_batches() -> None:
         finally:
             tx.close()
             rx.close()
+
+
+def test_a_dead_bus_gives_a_failed_applied_and_the_gateway_keeps_serving() -> None:
+    """The CAN server goes away: each hologram's transfer fails after the bounded send
+    retries (also when it fails in the first burst, sent from the receiving thread), is
+    reported with the bus error, shows in the status, and the gateway stays up."""
+    with RigProcesses() as rig:
+        server, url = rig.start_can_server()
+        port = url.rsplit(":", 1)[1].strip("/")
+        rig.start("fpga_emulator", "--set", f"bus.port={port}")
+        rig.start("gateway", "--set", f"bus.port={port}", "--set", "watchdog.enabled=false",
+                  "--set", "bus.send_retry_wait_s=0.001")
+        can_rig = CanRig(rig, port)
+        levels = np.full((50, 50), 7, np.uint16)
+        applied, state = can_rig.send(hologram(1, levels))
+        assert applied.ok and state is not None
+        server.stop()
+        for trap_id in (2, 3, 4):  # the first may still leave; by then the socket is gone
+            applied, _ = can_rig.send(hologram(trap_id, levels))
+        assert not applied.ok and "bus error" in applied.error, applied.error
+        st = rig.status("gateway")
+        assert "bus error" in st.last_error and st.counters.get("transfer_failed", 0) >= 1
+        assert ("gateway", "main") in rig.alive()

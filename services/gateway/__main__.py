@@ -70,6 +70,7 @@ class GatewayConfig:
 
 
 _OFF = object()  # work item: the watchdog asks to switch the outputs off
+Started = Generator[None, None, TransferResult] | TransferResult  # a transfer begun, or over
 
 
 class _Work:
@@ -82,7 +83,7 @@ class _Work:
 
     def __init__(self, on_drop: Callable[[], None]) -> None:
         self.cond = threading.Condition()
-        self.started: tuple[Generator[None, None, TransferResult], m.Hologram, int] | None = None
+        self.started: tuple[Started, m.Hologram, int] | None = None
         self.pending: Any = None
         self.busy = False
         self._on_drop = on_drop
@@ -106,8 +107,7 @@ class _Work:
             self.busy = True
             return True
 
-    def hand_over(self, started: tuple[Generator[None, None, TransferResult], m.Hologram, int],
-                  ) -> None:
+    def hand_over(self, started: tuple[Started, m.Hologram, int]) -> None:
         with self.cond:
             self.started = started
             self.cond.notify()
@@ -208,16 +208,17 @@ class Gateway(Service):
         assert self.sender is not None
         transfer = self.sender.transfer(np.asarray(holo.levels), holo.bits, True,
                                         self._superseded_check())
+        started: Started = transfer
         try:
             next(transfer)
-        except StopIteration:
-            pass  # done already (it failed at once): the CAN thread collects the result
+        except StopIteration as done:  # over at once (a bus error): the CAN thread reports it
+            started = done.value
         except Exception as exc:  # a bug must neither stop the gateway nor keep the sender
             self.work.release()
             self.log.exception("starting a transfer failed")
             self.error(f"sending failed: {type(exc).__name__}: {exc}", counter="worker_errors")
             return
-        self.work.hand_over((transfer, holo, rx_ns))
+        self.work.hand_over((started, holo, rx_ns))
 
     def on_heartbeat(self, beat: m.Heartbeat) -> None:
         self._activity()
@@ -271,8 +272,9 @@ class Gateway(Service):
                 if item is _OFF:
                     self.switch_off()
                 elif isinstance(item, tuple) and item[0] == "started":
-                    transfer, holo, rx_ns = item[1]
-                    self.report(finish(transfer), holo, rx_ns)
+                    started, holo, rx_ns = item[1]
+                    res = started if isinstance(started, TransferResult) else finish(started)
+                    self.report(res, holo, rx_ns)
                 else:
                     self.send(*item)
             except Exception as exc:  # keep serving: a bug must not stop the gateway
