@@ -182,3 +182,18 @@ def test_error_frames_are_counted_and_skipped() -> None:
     link = BusLink(FlakyBus(0, [error, data]), BusConfig())
     assert link.recv(0.1) == Frame(0x123, b"\x02")
     assert link.error_frames == 1
+
+
+def test_a_commit_that_brings_the_same_seq_back_is_still_a_new_state() -> None:
+    """A restarted gateway starts again at seq 1, which the boards may already drive: the
+    emulator must still see (and publish) the swap to the new levels."""
+    core = EmulatorCore(TILING, TIMING, p.FrameFormat())
+    link = SimulatedLink(core)
+    first = np.full((TILING.ny, TILING.nx), 3, np.uint16)
+    second = np.full((TILING.ny, TILING.nx), 9, np.uint16)
+    assert Sender(link, TILING, p.FrameFormat(), TIMING).apply(first, 8).seq == 1
+    res = Sender(link, TILING, p.FrameFormat(), TIMING).apply(second, 8)  # seq 1 again
+    assert res.ok and res.seq == 1
+    link.settle()
+    commits = [e for e in link.events if e.kind == "commit"]
+    assert len(commits) == 2 and np.array_equal(commits[-1].levels, second)

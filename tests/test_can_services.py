@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import queue
+import sys
 import time
 from collections.abc import Iterator
 
@@ -251,10 +252,11 @@ def test_remote_link_keeps_the_senders_stamps_and_batches() -> None:
             rx.close()
 
 
-def test_a_dead_bus_gives_a_failed_applied_and_the_gateway_keeps_serving() -> None:
-    """The CAN server goes away: each hologram's transfer fails after the bounded send
-    retries (also when it fails in the first burst, sent from the receiving thread), is
-    reported with the bus error, shows in the status, and the gateway stays up."""
+def test_a_dead_bus_gives_a_failed_applied_and_the_gateway_reopens_it() -> None:
+    """The CAN server goes away: the transfer under way fails after the bounded send retries
+    (also when it fails in the first burst, sent from the receiving thread) and is reported
+    with the bus error; the status says so and the gateway stays up; when the server is back
+    the gateway (and the emulator) reopen the bus and holograms are committed again."""
     with RigProcesses() as rig:
         server, url = rig.start_can_server()
         port = url.rsplit(":", 1)[1].strip("/")
@@ -266,9 +268,15 @@ def test_a_dead_bus_gives_a_failed_applied_and_the_gateway_keeps_serving() -> No
         applied, state = can_rig.send(hologram(1, levels))
         assert applied.ok and state is not None
         server.stop()
-        for trap_id in (2, 3, 4):  # the first may still leave; by then the socket is gone
-            applied, _ = can_rig.send(hologram(trap_id, levels))
+        applied, _ = can_rig.send(hologram(2, levels))
         assert not applied.ok and "bus error" in applied.error, applied.error
+        wait_for(lambda: rig.status("gateway").state == "no bus", 10, "gateway: no bus")
         st = rig.status("gateway")
-        assert "bus error" in st.last_error and st.counters.get("transfer_failed", 0) >= 1
-        assert ("gateway", "main") in rig.alive()
+        assert "CAN bus" in st.last_error and st.counters.get("transfer_failed", 0) >= 1
+        assert st.counters.get("bus_reopens", 0) == 1 and ("gateway", "main") in rig.alive()
+        rig.spawn("can_remote", [sys.executable, "-m", "can_remote", "-i", "virtual", "-c",
+                                 "acoustrap", "-H", "127.0.0.1", "-p", port])
+        wait_for(lambda: rig.status("gateway").state == "running"
+                 and rig.status("fpga_emulator").state == "running", 20, "bus reopened")
+        applied, state = can_rig.send(hologram(3, levels + 1))
+        assert applied.ok and state is not None and state.enabled, applied.error

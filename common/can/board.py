@@ -30,6 +30,7 @@ class Board:
         self.front_bits = 8
         self.front_seq = 0
         self.committed_once = False
+        self.swaps = 0  # buffer swaps so far (a commit may bring the same seq back: wraps)
         self._receiving = False
         self._back = bytearray()
         self._back_seq = 0
@@ -132,6 +133,7 @@ class Board:
             self.front = bytes(self._back[: self._nbytes])
             self.front_bits, self.front_seq = self._back_bits, self._back_seq
             self.committed_once = True
+            self.swaps += 1
             self.enabled = rec.enable
             self._receiving = False
             return self._ack(p.AckKind.COMMITTED, p.FLAG_COMPLETE, self.front_seq, rec.tag,

@@ -129,8 +129,9 @@ class BusLink:
 
     A send the bus refuses (``CanOperationError``: ENOBUFS on a full socketcan queue, bus-off,
     a closed remote socket) is retried ``send_retries`` times with doubling waits, then raised
-    as :class:`LinkError`. Error frames and frames that are not data frames are counted and
-    skipped by :meth:`recv`."""
+    as :class:`LinkError`; so is any failure to receive (the remote server gone: its
+    websocket's ``WebsocketClosed``). Error frames and frames that are not data frames are
+    counted and skipped by :meth:`recv`."""
 
     def __init__(self, bus: can.BusABC, cfg: BusConfig) -> None:
         self.bus = bus
@@ -204,7 +205,7 @@ class BusLink:
             remaining = deadline - time.monotonic()
             try:
                 msg = self.bus.recv(max(0.0, remaining))
-            except (can.CanError, OSError) as exc:
+            except Exception as exc:  # CanError, OSError, python-can-remote's WebsocketClosed
                 self.recv_errors += 1
                 raise LinkError(f"receive failed: {type(exc).__name__}: {exc}") from exc
             if msg is None:
@@ -221,3 +222,8 @@ class BusLink:
 
     def close(self) -> None:
         self.bus.shutdown()
+
+    def close_quietly(self) -> None:
+        """Close a link that has already failed (its bus may raise while shutting down)."""
+        with contextlib.suppress(Exception):  # the bus is gone either way
+            self.bus.shutdown()

@@ -132,14 +132,14 @@ class EmulatorCore:
         except p.ProtocolError:
             self.counters.malformed += 1
             return
-        before = [(b.front_seq, b.committed_once, b.enabled) for b in self.live]
+        before = [(b.swaps, b.enabled) for b in self.live]
         for board in self.live:
             ack = board.handle(rec)
             if ack is not None:
                 ready = t + self.faults.reply_delay_s(board.index)
                 self.clock.offer(ready, p.ack_frame(self.fmt, ack), board.index, "tx")
         if isinstance(rec, p.Commit | p.Output):
-            after = [(b.front_seq, b.committed_once, b.enabled) for b in self.live]
+            after = [(b.swaps, b.enabled) for b in self.live]
             switched = sum(1 for x, y in zip(before, after) if x != y)
             if isinstance(rec, p.Commit) and switched:
                 self.counters.commits += 1

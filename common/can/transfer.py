@@ -104,6 +104,7 @@ class TransferResult:
     payload_bytes: int = 0
     retries: int = 0
     superseded: bool = False
+    bus_failed: bool = False  # the bus refused to send: the link needs reopening
     error: str = ""
     notes: list[str] = field(default_factory=list)  # why each retry was needed
 
@@ -155,6 +156,13 @@ class Sender:
             1e9 * frame_time_bounds_s(self.fmt.frame(p.ACK_BASE, bytes(p.ACK_LEN)), timing)[1]
         )
         self._prepare_begin(p.MAX_BITS)
+
+    def relink(self, link: Link) -> None:
+        """Go on over ``link`` (the bus was reopened): sequence numbers and request tags
+        continue, so no answer on the old bus can be taken for one on the new."""
+        self.link = link
+        self._free_lo_ns = self._free_hi_ns = 0
+        self._prepare_begin(self._prepared_begin[0][1] if self._prepared_begin else p.MAX_BITS)
 
     def layout(self, bits: int) -> p.Layout:
         if bits not in self._layouts:
@@ -292,6 +300,7 @@ class Sender:
         except _FailedError as exc:
             res.error = str(exc)
         except LinkError as exc:
+            res.bus_failed = True
             res.error = f"hologram seq {seq}: bus error: {exc}"
         res.frames = self.frames_sent - first_frames
         self._prepare_begin(bits)
@@ -455,6 +464,7 @@ class Sender:
                     break
                 res.retries += 1
         except LinkError as exc:
+            res.bus_failed = True
             res.error = f"output switch: bus error: {exc}"
         res.frames = self.frames_sent - first_frames
         return res

@@ -127,7 +127,7 @@ class FpgaEmulator(Service):
                         self.publish_state(out)
             except LinkError as exc:
                 self.error(f"CAN bus failed: {exc}", counter="bus_errors")
-                self.link.close()
+                self.link.close_quietly()
                 self.link = None
             except Exception as exc:  # keep emulating: count, log, go on
                 self.log.exception("emulator loop failed")

@@ -158,6 +158,8 @@ class Gateway(Service):
                                 rig.can.data_bitrate if rig.can.fd else None)
         self.link: BusLink | None = None
         self.sender: Sender | None = None
+        self._bus_failed = False  # the last transfer met a bus error: reopen the link
+        self._retired: Sender | None = None  # the sender of a failed link, until reopened
         self.applied_pub = self.publisher("gateway", Topic.APPLIED)
         self.work = _Work(on_drop=lambda: self.count("dropped_stale.phases"))
         self._arrivals = 0
@@ -256,7 +258,11 @@ class Gateway(Service):
                        f"{type(exc).__name__}: {exc}", counter="bus_open_errors")
             return False
         self.link = BusLink(bus, self.cfg.bus)
-        self.sender = Sender(self.link, self.tiling, self.fmt, self.timing, self.cfg.sender)
+        if self._retired is not None:  # reopened: sequence numbers and tags go on
+            self._retired.relink(self.link)
+            self.sender, self._retired = self._retired, None
+        else:
+            self.sender = Sender(self.link, self.tiling, self.fmt, self.timing, self.cfg.sender)
         self.state = "running"
         return True
 
@@ -281,7 +287,22 @@ class Gateway(Service):
                 self.log.exception("sending failed")
                 self.error(f"sending failed: {type(exc).__name__}: {exc}", counter="worker_errors")
             finally:
+                self._reopen_if_failed()
                 self.work.release()
+
+    def _reopen_if_failed(self) -> None:
+        """After the bus refused to send (the CAN server or adapter went away), close the
+        link; the CAN thread opens a new one (every 0.5 s until it works) before the next
+        transfer, which starts again from BEGIN."""
+        if not self._bus_failed or self.link is None:
+            return
+        self._bus_failed = False
+        self._retired, self.sender = self.sender, None  # receiving threads now queue instead
+        self.link.close_quietly()
+        self.link = None
+        self.state = "no bus"
+        self.log.warning("CAN bus failed: reopening it")
+        self.count("bus_reopens")
 
     def _superseded_check(self) -> Callable[[], bool]:
         with self._arrival_lock:
@@ -322,6 +343,7 @@ class Gateway(Service):
                 trace = trace.stamped("commit", t_commit)
         if res.notes:
             self.log.info("seq %d: %d retries: %s", res.seq, res.retries, " | ".join(res.notes))
+        self._bus_failed = self._bus_failed or res.bus_failed
         if res.ok:
             self.count("applied")
             self.committed_any = self.committed_any or res.enabled
