@@ -197,3 +197,41 @@ def test_a_commit_that_brings_the_same_seq_back_is_still_a_new_state() -> None:
     link.settle()
     commits = [e for e in link.events if e.kind == "commit"]
     assert len(commits) == 2 and np.array_equal(commits[-1].levels, second)
+
+
+class LosesFirstReportLink(SimulatedLink):
+    """A simulated link on which the gateway never hears board 1's first ACK."""
+
+    def __init__(self, core: EmulatorCore) -> None:
+        super().__init__(core)
+        self.lost = 0
+        self.sent_ids: list[int] = []
+
+    def send(self, frame: Frame) -> None:
+        self.sent_ids.append(frame.arbitration_id)
+        super().send(frame)
+
+    def recv(self, timeout_s: float) -> Frame | None:
+        frame = super().recv(timeout_s)
+        if frame is not None and frame.arbitration_id == p.ACK_BASE + 1 and not self.lost:
+            self.lost += 1
+            return None
+        return frame
+
+
+def test_a_lost_report_is_asked_for_with_check_and_the_hologram_commits() -> None:
+    """Board 1's own report never reaches the gateway: after report_margin_s the gateway sends
+    one CHECK, takes board 1's answer and commits, without a retry round."""
+    fmt = p.FrameFormat()
+    core = EmulatorCore(TILING, TIMING, fmt)
+    link = LosesFirstReportLink(core)
+    sender = Sender(link, TILING, fmt, TIMING, SenderConfig(report_margin_s=0.004))
+    levels = np.full((TILING.ny, TILING.nx), 5, np.uint16)
+    t0 = link.t_s
+    res = sender.apply(levels, 8)
+    assert res.ok and res.retries == 0 and link.lost == 1
+    assert link.sent_ids.count(p.ID_CHECK) == 1
+    assert set(res.buffer_acks_ns) == {0, 1, 2, 3}
+    assert link.t_s - t0 >= 0.004  # it waited for the report before asking
+    link.settle()
+    assert np.array_equal([e for e in link.events if e.kind == "commit"][-1].levels, levels)
