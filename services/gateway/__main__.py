@@ -198,18 +198,21 @@ class Gateway(Service):
         rx_ns = time.time_ns()
         with self._arrival_lock:
             self._arrivals += 1
-        if (self.cfg.start_on_receive and holo.enabled and self.sender is not None
-                and self.work.claim_idle()):
-            self.start(holo, rx_ns)
-        else:
+        if not (self.cfg.start_on_receive and holo.enabled and self.start(holo, rx_ns)):
             self.work.put((holo, rx_ns))
 
-    def start(self, holo: m.Hologram, rx_ns: int) -> None:
-        """On the receiving thread, holding the sender: BEGIN and the first burst, then hand
-        the transfer to the CAN thread."""
-        assert self.sender is not None
-        transfer = self.sender.transfer(np.asarray(holo.levels), holo.bits, True,
-                                        self._superseded_check())
+    def start(self, holo: m.Hologram, rx_ns: int) -> bool:
+        """On the receiving thread: if the sender is idle and on a bus, send BEGIN and the
+        first burst, then hand the transfer to the CAN thread. False: the CAN thread must
+        take the hologram (busy, or the bus is being reopened)."""
+        if not self.work.claim_idle():
+            return False
+        sender = self.sender  # read after the claim: the CAN thread drops it only while busy
+        if sender is None:
+            self.work.release()
+            return False
+        transfer = sender.transfer(np.asarray(holo.levels), holo.bits, True,
+                                   self._superseded_check())
         started: Started = transfer
         try:
             next(transfer)
@@ -219,8 +222,9 @@ class Gateway(Service):
             self.work.release()
             self.log.exception("starting a transfer failed")
             self.error(f"sending failed: {type(exc).__name__}: {exc}", counter="worker_errors")
-            return
+            return True
         self.work.hand_over((started, holo, rx_ns))
+        return True
 
     def on_heartbeat(self, beat: m.Heartbeat) -> None:
         self._activity()
