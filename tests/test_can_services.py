@@ -272,7 +272,9 @@ def test_a_dead_bus_gives_a_failed_applied_and_the_gateway_reopens_it() -> None:
         assert not applied.ok and "bus error" in applied.error, applied.error
         wait_for(lambda: rig.status("gateway").state == "no bus", 10, "gateway: no bus")
         st = rig.status("gateway")
-        assert "CAN bus" in st.last_error and st.counters.get("transfer_failed", 0) >= 1
+        # the transfer's bus error, or (once the CAN thread retried) the failed reopening
+        assert ("bus error" in st.last_error or "cannot open CAN bus" in st.last_error), st
+        assert st.counters.get("transfer_failed", 0) >= 1
         assert st.counters.get("bus_reopens", 0) == 1 and ("gateway", "main") in rig.alive()
         rig.spawn("can_remote", [sys.executable, "-m", "can_remote", "-i", "virtual", "-c",
                                  "acoustrap", "-H", "127.0.0.1", "-p", port])
