@@ -17,6 +17,12 @@ particles' ka = 2-3.4) it does, so a table is made for one diameter (``diameter_
 the trap centre (the partial-wave force lifts a ka ≈ 2-3 sphere well above a focus or a vortex;
 :func:`common.acoustics.trapmetrics.find_equilibrium`). On hardware a table is a starting point
 to calibrate, not a measurement.
+
+A table is also made for one set of drive parameters (``params``: a trap's ``level`` or a
+focus's ``pressure_pa``, :mod:`common.acoustics.traps`), because a trap driven below full level
+rests a particle elsewhere; the parameters are resolved per depth by
+:func:`common.acoustics.traps.drive_params` at the rig's element amplitude (a focus at a fixed
+``pressure_pa`` has the same focal pressure at every depth). No params: full level.
 """
 
 from __future__ import annotations
@@ -34,7 +40,7 @@ from common.acoustics.forcemodel import FORCE_MODELS, make_force_model
 from common.acoustics.geometry import ArrayGeometry
 from common.acoustics.gorkov import MATERIALS, Material, Particle
 from common.acoustics.trapmetrics import find_equilibrium
-from common.acoustics.traps import synthesize
+from common.acoustics.traps import drive_params, synthesize
 from common.rig import RigConfig, load_rig
 
 REFERENCE_DIAMETER_M = 500e-6  # under Gor'kov any diameter gives the same offset
@@ -45,6 +51,7 @@ REFERENCE_DIAMETER_M = 500e-6  # under Gor'kov any diameter gives the same offse
 # offsets vary faster with depth, so it samples more of them.
 ABOVE_M = {"gorkov": 0.0, "partial-wave": 20e-3}
 SAMPLES = {"gorkov": 7, "partial-wave": 13}
+DriveParams = dict[str, float] | None  # a table's drive parameters (module doc); None: full
 TABLES_FILE = Path(__file__).with_name("rest_tables.json")  # written by ``main`` below
 
 
@@ -85,20 +92,23 @@ class RestCompensator:
                              f"{', '.join(FORCE_MODELS)}")
         self.samples = SAMPLES[self.force_model] if samples is None else int(samples)
         self.above_m = ABOVE_M[self.force_model]
-        self._tables: dict[tuple[str, str, float], tuple[np.ndarray, np.ndarray]] = {}
+        self._tables: dict[tuple[str, str, float, str], tuple[np.ndarray, np.ndarray]] = {}
         self._lock = threading.Lock()
         self._stored = self._read(tables_file)
 
-    def _read(self, path: Path | None) -> dict[tuple[str, str, float], tuple[np.ndarray, ...]]:
+    def _read(self, path: Path | None
+              ) -> dict[tuple[str, str, float, str], tuple[np.ndarray, ...]]:
         """The stored tables that fit this rig and model (an absent file: none)."""
         if path is None or not path.exists():
             return {}
         doc = json.loads(path.read_text(encoding="utf-8"))
         fp = json.loads(json.dumps(rig_fingerprint(self.rig, self.samples, self.above_m)))
-        out: dict[tuple[str, str, float], tuple[np.ndarray, ...]] = {}
+        out: dict[tuple[str, str, float, str], tuple[np.ndarray, ...]] = {}
         for t in doc.get("tables", []):
             if t["force_model"] == self.force_model and t["rig"] == fp:
-                out[(t["kind"], t["material"], float(t["diameter_m"]))] = (
+                key = (t["kind"], t["material"], float(t["diameter_m"]),
+                       params_key(t.get("params")))
+                out[key] = (
                     np.array(t["depth_m"], dtype=float),
                     np.array(t["offset_m"], dtype=float).reshape(-1, 3),
                 )
@@ -115,13 +125,15 @@ class RestCompensator:
         return np.array([(lo[0] + hi[0]) / 2, (lo[1] + hi[1]) / 2, z_m])
 
     def table(
-        self, kind: str, material: Material, diameter_m: float = REFERENCE_DIAMETER_M
+        self, kind: str, material: Material, diameter_m: float = REFERENCE_DIAMETER_M,
+        params: DriveParams = None,
     ) -> tuple[np.ndarray, np.ndarray]:
-        """(depths (S,), offsets (S, 3)) for ``kind`` and a ``material`` sphere of
-        ``diameter_m``; computed on first use (about a second under Gor'kov, a few under the
-        partial-wave force) — call :meth:`prepare` at start-up to keep it off the loop's path.
+        """(depths (S,), offsets (S, 3)) for ``kind`` driven with ``params`` (module doc) and
+        a ``material`` sphere of ``diameter_m``; computed on first use (about a second under
+        Gor'kov, a few under the partial-wave force) — call :meth:`prepare` at start-up to
+        keep it off the loop's path.
         Depths where no stable equilibrium exists are left out."""
-        key = (kind, material.name, float(diameter_m))
+        key = (kind, material.name, float(diameter_m), params_key(params))
         with self._lock:
             if key in self._tables:
                 return self._tables[key]
@@ -134,7 +146,8 @@ class RestCompensator:
         depths, offsets = [], []
         for z in self.depths_m():
             centre = self._axis_point(float(z))
-            phases = synthesize(kind, self.geom, centre, {})
+            prm = drive_params(kind, self.geom, centre, params, self.rig.array.source_pa_m)
+            phases = synthesize(kind, self.geom, centre, prm)
             eq, ok = find_equilibrium(self.geom, phases, centre, model, None, self.above_m)
             if ok:
                 depths.append(float(z))
@@ -144,18 +157,23 @@ class RestCompensator:
             self._tables[key] = result
         return result
 
-    def prepare(self, kinds: tuple[str, ...], materials: tuple[Material, ...]) -> None:
-        """Tabulate every (kind, material) pair now."""
+    def prepare(self, kinds: tuple[str, ...], materials: tuple[Material, ...],
+                driven: tuple[tuple[str, Material, dict[str, float]], ...] = ()) -> None:
+        """Tabulate every (kind, material) pair at full level now, and each (kind, material,
+        params) of ``driven``."""
         for kind in kinds:
             for mat in materials:
                 self.table(kind, mat)
+        for kind, mat, prm in driven:
+            self.table(kind, mat, params=prm)
 
     def offset(
-        self, kind: str, material: Material, z_m: float, diameter_m: float = REFERENCE_DIAMETER_M
+        self, kind: str, material: Material, z_m: float, diameter_m: float = REFERENCE_DIAMETER_M,
+        params: DriveParams = None,
     ) -> np.ndarray:
         """Rest offset (3,) m at depth ``z_m`` (linear in z, clamped at the table's ends);
         zero when the trap holds the material nowhere on the axis."""
-        depths, offsets = self.table(kind, material, diameter_m)
+        depths, offsets = self.table(kind, material, diameter_m, params)
         if depths.size == 0:
             return np.zeros(3)
         return np.array([np.interp(z_m, depths, offsets[:, a]) for a in range(3)])
@@ -166,20 +184,31 @@ class RestCompensator:
         material: Material,
         target_m: np.ndarray,
         diameter_m: float = REFERENCE_DIAMETER_M,
+        params: DriveParams = None,
     ) -> np.ndarray:
-        """The trap centre (3,) m that makes ``material`` rest at ``target_m``: solves
-        c + offset(c_z) = target by fixed-point iteration (offset varies slowly with z)."""
+        """The trap centre (3,) m that makes ``material`` rest at ``target_m`` under the trap
+        driven with ``params``: solves c + offset(c_z) = target by fixed-point iteration
+        (offset varies slowly with z)."""
         target = np.asarray(target_m, dtype=float)
         centre = target.copy()
         for _ in range(3):
-            centre = target - self.offset(kind, material, float(centre[2]), diameter_m)
+            centre = target - self.offset(kind, material, float(centre[2]), diameter_m, params)
         return centre
+
+
+def params_key(params: DriveParams) -> str:
+    """The canonical text of a table's drive parameters ("" for none: full level)."""
+    if not params:
+        return ""
+    return json.dumps({k: float(v) for k, v in sorted(params.items())}, sort_keys=True)
 
 
 def main(argv: list[str] | None = None) -> int:
     """``python -m common.acoustics.rest [--rig FILE] [--force-model M] [--kinds K,..]
-    [--materials PS,PDMS] [--out FILE]``: compute the rest-offset tables from the model and
-    store them (replacing the stored entries of the same model, kind, material and rig)."""
+    [--materials PS,PDMS] [--params JSON] [--out FILE]``: compute the rest-offset tables from
+    the model and store them (replacing the stored entries of the same model, kind, material,
+    drive parameters and rig). ``--params '{"pressure_pa": 53000}'``: tables for traps driven
+    so (:mod:`common.acoustics.traps`); default: full level."""
     ap = argparse.ArgumentParser(prog="python -m common.acoustics.rest",
                                  description=main.__doc__.splitlines()[0] if main.__doc__ else "")
     ap.add_argument("--rig", default=None)
@@ -188,9 +217,20 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--kinds", default="focus,octahedron,vortex")
     ap.add_argument("--materials", default="PS,PDMS")
     ap.add_argument("--out", default=str(TABLES_FILE))
+    ap.add_argument("--params", default="", help="drive parameters as JSON, e.g. "
+                    "'{\"pressure_pa\": 53000}' or '{\"level\": 0.04}' (default: full level)")
     ap.add_argument("--skip-stored", action="store_true",
                     help="leave out the pairs the file already holds for this model and rig")
     args = ap.parse_args(argv)
+    try:
+        drive = json.loads(args.params) if args.params else None
+        if drive is not None and not (isinstance(drive, dict) and all(
+                isinstance(v, int | float) and not isinstance(v, bool) for v in drive.values())):
+            raise ValueError("expected a JSON object of numbers")
+    except ValueError as exc:
+        print(f"rest: --params = {args.params!r}: {exc}", file=sys.stderr)
+        return 2
+    pkey = params_key(drive)
     rig = load_rig(args.rig)
     geom = ArrayGeometry.from_rig(rig)
     out = Path(args.out)
@@ -205,19 +245,22 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     if args.skip_stored:
         stored = {(t["kind"], t["material"]) for t in doc.get("tables", [])
-                  if t["force_model"] == comp.force_model and t["rig"] == fp}
+                  if t["force_model"] == comp.force_model and t["rig"] == fp
+                  and params_key(t.get("params")) == pkey}
         pairs = [pair for pair in pairs if pair not in stored]
     # entries of an older key format (other fingerprint fields) can never match: dropped
     kept = [t for t in doc.get("tables", []) if set(t["rig"]) == set(fp) and not (
         t["force_model"] == comp.force_model and t["rig"] == fp
-        and (t["kind"], t["material"]) in pairs)]
+        and params_key(t.get("params")) == pkey and (t["kind"], t["material"]) in pairs)]
     new = []
     for kind, name in pairs:
-        depths, offsets = comp.table(kind, MATERIALS[name])
-        print(f"{comp.force_model} {kind} {name}: held at {depths.size}/{comp.samples} "
-              f"depths; offsets z {np.round(offsets[:, 2] * 1e3, 2).tolist()} mm", flush=True)
+        depths, offsets = comp.table(kind, MATERIALS[name], params=drive)
+        print(f"{comp.force_model} {kind} {name} {pkey or 'full level'}: held at "
+              f"{depths.size}/{comp.samples} depths; offsets z "
+              f"{np.round(offsets[:, 2] * 1e3, 2).tolist()} mm", flush=True)
         new.append({"force_model": comp.force_model, "kind": kind, "material": name,
                     "diameter_m": REFERENCE_DIAMETER_M, "rig": fp,
+                    **({"params": json.loads(pkey)} if pkey else {}),
                     "depth_m": depths.tolist(), "offset_m": offsets.tolist()})
     doc = {"note": "rest-offset tables: equilibrium under gravity − trap centre on the axis "
                    "through the workspace centre, per trap-centre depth; made by "

@@ -22,6 +22,29 @@ Kinds (``TRAP_KINDS``) and their parameters (all optional; unknown ones are refu
   ``diameter_m``, default 2.4 mm), ``amplitudes``, ``nulls_m`` (default [[0, 0, 0]]),
   ``iterations`` (20), ``time_budget_s`` (0.004: with set-up and the final evaluation the
   call stays within the 5 ms goal).
+
+Every kind also takes ``level`` (0 < level ≤ 1, default 1): the **drive level**, the fraction
+of the trap's full pressure, realised with phases only (the array has no amplitude control,
+docs/acoustics.md §5 and §9.9). A checkerboard phase carrier is added to the trap's phases:
+element (ix, iy) gets φ_i + s_i δ with s_i = (−1)^(ix+iy) and δ = arccos(level). Then
+q_i = A e^{iφ_i} (cos δ + i s_i sin δ), so the field is exactly
+p(r) = cos δ · p_φ(r) + i sin δ · p_φs(r), where p_φ is the trap's own field and p_φs the
+field of the trap's phases times the checkerboard. The checkerboard is a phase gradient of
+π per pitch d along x and y, k_t = (π/d)(±1, ±1) (all four equivalent on the grid): it steers
+p_φs into four grating lobes at sin θ = λ/(d√2) along the array's diagonals (θ = 27.1° for
+λ = 0.644 mm, d = 1 mm; the next orders, |k_t| = π√10/d > k, are evanescent), i.e. the trap
+displaced by z tan θ ≈ 0.51 z along each diagonal, while near the trap the alternating
+signs cancel (|p_φs| ≤ 3e-4 |p_φ| at a focus in the workspace, measured). So the trap's
+pressure scales by cos δ = level and its force by level², and the rest of the radiated
+power, sin²δ, leaves in the four diagonal lobes (:func:`level_lobe_angle_rad`).
+
+A ``focus`` may instead be given ``pressure_pa``: the focal pressure amplitude (Pa) to drive
+it at. It is not a :func:`synthesize` parameter (the phases do not know the element
+amplitude): :func:`drive_params` turns it into ``level`` = pressure_pa / |p_full(P)|, with
+|p_full(P)| the full-level focus's pressure at its focal point by the propagator at the
+element amplitude the caller names (clamped to level 1 when the array cannot reach it). The
+hologram service, the rest tables and the tools all call it, so a trap command carrying
+``pressure_pa`` means the same focus everywhere.
 """
 
 from __future__ import annotations
@@ -35,6 +58,7 @@ from typing import Any
 import numpy as np
 
 from common.acoustics.fastmath import atan2_fast, wrap_phase
+from common.acoustics.field import pressure
 from common.acoustics.geometry import ArrayGeometry
 from common.acoustics.solver import iterative_backpropagation
 
@@ -42,14 +66,16 @@ TWO_PI = 2.0 * math.pi
 PAPER_OCTAHEDRON_DIAMETER_M = 2.4e-3
 TUNED_FILE = Path(__file__).with_name("octahedron_tuned.json")
 
+LEVEL_PARAM = "level"  # every kind's drive level (module doc)
 TRAP_KINDS: dict[str, frozenset[str]] = {
-    "focus": frozenset(),
-    "octahedron": frozenset({"diameter_m", "offsets_rad"}),
-    "octahedron-paper": frozenset({"diameter_m"}),
-    "vortex": frozenset({"charge"}),
-    "twin": frozenset({"axis"}),
+    "focus": frozenset({LEVEL_PARAM}),
+    "octahedron": frozenset({"diameter_m", "offsets_rad", LEVEL_PARAM}),
+    "octahedron-paper": frozenset({"diameter_m", LEVEL_PARAM}),
+    "vortex": frozenset({"charge", LEVEL_PARAM}),
+    "twin": frozenset({"axis", LEVEL_PARAM}),
     "ib": frozenset(
-        {"foci_m", "amplitudes", "nulls_m", "iterations", "time_budget_s", "diameter_m"}
+        {"foci_m", "amplitudes", "nulls_m", "iterations", "time_budget_s", "diameter_m",
+         LEVEL_PARAM}
     ),
 }
 
@@ -182,6 +208,83 @@ def octahedron_phases(
     return wrap_phase(geom.wavenumber_rad_m * dist + offsets)
 
 
+@lru_cache(maxsize=8)
+def checkerboard(geom: ArrayGeometry) -> np.ndarray:
+    """s_i = (−1)^(ix+iy) (N,) in element order: the drive level's phase carrier."""
+    ix, iy = np.meshgrid(np.arange(geom.nx), np.arange(geom.ny), indexing="xy")
+    s = np.where((ix + iy).ravel() % 2 == 0, 1.0, -1.0)
+    s.setflags(write=False)
+    return s
+
+
+def check_level(kind: str, value: Any) -> float:
+    """Validate a drive level: a number with 0 < level ≤ 1 (fraction of the full pressure)."""
+    if isinstance(value, bool) or not isinstance(value, int | float | np.floating) or not (
+            math.isfinite(value)):
+        raise TrapError(f"trap '{kind}': parameter '{LEVEL_PARAM}' = {value!r}: expected a "
+                        f"number, the fraction of the full pressure (0 < level ≤ 1)")
+    if not 0.0 < float(value) <= 1.0:
+        raise TrapError(f"trap '{kind}': parameter '{LEVEL_PARAM}' = {value!r}: must satisfy "
+                        f"0 < level ≤ 1 (the fraction of the full pressure)")
+    return float(value)
+
+
+def level_carrier_rad(level: float) -> float:
+    """The carrier's phase swing δ = arccos(level), rad: the trap's pressure scales by cos δ."""
+    return math.acos(level)
+
+
+def level_lobe_angle_rad(geom: ArrayGeometry) -> float:
+    """Polar angle θ (rad) of the four diagonal grating lobes the carrier sends the diverted
+    power into: sin θ = |k_t| / k with k_t = (π/d)(±1, ±1), i.e. sin θ = λ / (d √2)
+    (the grating equation for a phase step of π per pitch d along both axes)."""
+    return math.asin(min(1.0, geom.wavelength_m / (geom.pitch_m * math.sqrt(2.0))))
+
+
+def apply_level(geom: ArrayGeometry, phases: np.ndarray, level: float) -> np.ndarray:
+    """Phases (N,) rad in [0, 2π) of the same trap at drive ``level``: φ_i + s_i arccos(level)
+    (module doc); ``level`` = 1 returns the phases unchanged (wrapped)."""
+    if level >= 1.0:
+        return wrap_phase(phases)
+    return wrap_phase(phases + checkerboard(geom) * level_carrier_rad(level))
+
+
+PRESSURE_PARAM = "pressure_pa"  # a focus's drive as a focal pressure (module doc)
+
+
+def drive_params(
+    kind: str,
+    geom: ArrayGeometry,
+    position_m: np.ndarray | list[float] | tuple[float, ...],
+    params: dict[str, Any] | None,
+    amplitude_pa_m: float,
+) -> dict[str, Any]:
+    """``params`` for :func:`synthesize`: a focus's ``pressure_pa`` (Pa, > 0) replaced by the
+    ``level`` that drives the focus at ``position_m`` at that focal pressure with elements of
+    amplitude ``amplitude_pa_m`` (Pa·m): level = min(1, pressure_pa / |p_full(P)|). Other
+    parameters pass unchanged. Raises :class:`TrapError` naming a bad field."""
+    prm = {} if params is None else dict(params)
+    if PRESSURE_PARAM not in prm:
+        return prm
+    raw = prm.pop(PRESSURE_PARAM)
+    if kind != "focus":
+        raise TrapError(f"trap '{kind}': parameter '{PRESSURE_PARAM}' = {raw!r}: only a "
+                        f"focus takes a focal pressure (use '{LEVEL_PARAM}')")
+    if LEVEL_PARAM in prm:
+        raise TrapError(f"trap '{kind}': parameters '{PRESSURE_PARAM}' and '{LEVEL_PARAM}' "
+                        f"both given: one drive at a time")
+    value = _number(kind, PRESSURE_PARAM, raw, 0.0, 1e8)
+    if value <= 0.0:
+        raise TrapError(f"trap '{kind}': parameter '{PRESSURE_PARAM}' = {raw!r}: must be > 0 Pa")
+    if not (math.isfinite(amplitude_pa_m) and amplitude_pa_m > 0):
+        raise TrapError(f"drive_params: amplitude_pa_m = {amplitude_pa_m!r}: must be > 0")
+    pos = check_position(position_m)
+    full = abs(complex(pressure(geom, focus_phases(geom, pos), pos[None, :],
+                                amplitude_pa_m)[0]))
+    prm[LEVEL_PARAM] = min(1.0, value / full) if full > 0 else 1.0
+    return prm
+
+
 def synthesize(
     kind: str,
     geom: ArrayGeometry,
@@ -199,7 +302,15 @@ def synthesize(
         allowed = ", ".join(sorted(TRAP_KINDS[kind])) or "none"
         raise TrapError(f"trap '{kind}': unknown parameter '{unknown[0]}' (allowed: {allowed})")
     pos = check_position(position_m)
+    if LEVEL_PARAM in prm:
+        level = check_level(kind, prm.pop(LEVEL_PARAM))
+        return apply_level(geom, _synthesize(kind, geom, pos, prm), level)
+    return _synthesize(kind, geom, pos, prm)
 
+
+def _synthesize(kind: str, geom: ArrayGeometry, pos: np.ndarray, prm: dict[str, Any]
+                ) -> np.ndarray:
+    """:func:`synthesize` at full level, for a checked kind, position and parameter set."""
     if kind == "focus":
         return focus_phases(geom, pos)
     if kind in ("octahedron", "octahedron-paper"):

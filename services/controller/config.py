@@ -5,17 +5,18 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import Any, ClassVar
 
+from common.acoustics.plan import TRAPS_OF_MODEL, planned_trap
+
 STRATEGIES = ("paper", "intercept")
-# Operator's material choice → trap kind, per the rig's force model (``array.force_model``).
-# Gor'kov (the paper, Section III): positive-contrast particles (PS) sit in the pressure null
-# of the octahedral trap, negative-contrast ones (PDMS) in a single focus. Partial-wave (valid
-# at the particles' ka = 2-3.4; docs/acoustics.md §9): the octahedron gives PS no stable
-# equilibrium; a vortex lifts PS by its travelling-wave force and confines it in its dark core,
-# several mm above the vortex's focus (the rest-offset table places it).
-TRAPS_OF_MODEL = {
-    "gorkov": {"positive": "octahedron", "negative": "focus"},
-    "partial-wave": {"positive": "vortex", "negative": "focus"},
-}
+# Operator's material choice → trap kind and drive, per the rig's force model
+# (``array.force_model``; the table lives in common.acoustics.plan, which the hologram service
+# reads too). Gor'kov (the paper, Section III): positive-contrast particles (PS) sit in the
+# pressure null of the octahedral trap, negative-contrast ones (PDMS) in a single focus.
+# Partial-wave (valid at the particles' ka = 2-3.4; docs/acoustics.md §9): the octahedron gives
+# PS no stable equilibrium; a vortex lifts PS by its travelling-wave force and confines it in
+# its dark core, several mm above the vortex's focus (the rest-offset table places it); PDMS is
+# held by a focus driven at a focal pressure of 53 kPa (params.pressure_pa, realised with
+# phases only; docs/acoustics.md §9.9), resting ~1-2.7 mm above it.
 TRAP_OF_MATERIAL = TRAPS_OF_MODEL["gorkov"]
 
 
@@ -203,6 +204,11 @@ class ControllerConfig:
     def trap_kind(self, material: str, force_model: str) -> str:
         """The trap kind for an operator contrast under the rig's ``force_model``."""
         return TRAPS_OF_MODEL[force_model][material]
+
+    def trap_params(self, material: str, force_model: str) -> dict[str, float]:
+        """The drive parameters of that trap (e.g. a focus's ``pressure_pa``, Pa; empty at
+        full level), from :mod:`common.acoustics.plan`."""
+        return planned_trap(material, force_model)[1]
 
     def zone_radius_m(self, kind: str) -> float:
         """The trapping zone radius of a trap kind (m)."""

@@ -318,9 +318,16 @@ class TrappingMachine:
         trap = PlacedTrap(self.next_trap_id, kind, np.asarray(position_m, dtype=float))
         self.next_trap_id += 1
         rest = self.cfg.rest_material(self.material) if kind != "off" and self.material else None
+        # the planned trap's drive (a focus's pressure_pa for negative contrast under the
+        # partial-wave model) goes with every trap of the armed kind
+        params: dict[str, Any] = (
+            self.cfg.trap_params(self.material, self.rig.array.force_model)
+            if self.material and kind == self.kind else {})
+        if rest is not None:
+            params["rest_material"] = rest
         out.traps.append(m.TrapCommand(
             trap_id=trap.trap_id, kind=kind, position_m=trap.position_m.copy(),
-            params={} if rest is None else {"rest_material": rest}, trace=trace,
+            params=params, trace=trace,
         ))
         self.commanded[trap.trap_id] = trap
         while len(self.commanded) > 64:

@@ -20,6 +20,7 @@ from typing import Any, ClassVar
 
 from common import messages as m
 from common.acoustics import MATERIALS
+from common.acoustics.plan import contrast_of, planned_drives
 from common.calibration import CalibrationError, source_amplitude_pa_m
 from common.keys import Topic
 from common.rig import ConfigError
@@ -55,8 +56,14 @@ class HologramService(Service):
         unknown = [x for x in self.cfg.rest_materials if x not in MATERIALS]
         if unknown:
             raise ConfigError(f"field 'rest_materials' = {unknown[0]!r}: not a known material")
+        # the planned traps driven below full level (e.g. the PDMS focus at 53 kPa under the
+        # partial-wave model), for each configured rest material
+        driven = tuple((kind, MATERIALS[x], prm)
+                       for contrast, kind, prm in planned_drives(self.rig.array.force_model)
+                       for x in dict.fromkeys(self.cfg.rest_materials)
+                       if contrast_of(MATERIALS[x], self.rig.medium) == contrast)
         self.builder.rest.prepare(self.cfg.rest_kinds,
-                                  tuple(MATERIALS[x] for x in self.cfg.rest_materials))
+                                  tuple(MATERIALS[x] for x in self.cfg.rest_materials), driven)
         self.last: dict[str, Any] = {}
         self.synth_ms_max = 0.0
         self.pub = self.publisher("hologram", Topic.PHASES)

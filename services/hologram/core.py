@@ -13,6 +13,14 @@ field and the value; nothing is published for it.
 centre is shifted by the tabulated equilibrium offset. The hologram's ``position_m`` stays the
 commanded rest position.
 
+Drive parameters (every kind: ``level``, 0 < level ≤ 1, the fraction of the trap's full
+pressure; a focus: ``pressure_pa``, its focal pressure amplitude in Pa) are realised with
+phases only by :func:`common.acoustics.traps.drive_params` and :func:`synthesize` (a
+checkerboard carrier, docs/acoustics.md §9.9); ``pressure_pa`` is turned into a level at this
+service's element amplitude. With ``rest_material`` the rest table of that drive is used (the
+planned drives are prepared at start-up, :mod:`common.acoustics.plan`; another drive's table
+is computed on first use, seconds under the partial-wave force).
+
 The rest offsets depend on the array's amplitude (the trap's force ∝ source_pa_m², the weight
 does not): ``source_pa_m`` is the element amplitude the tables are computed with, the one the
 hydrophone calibration measured (``common.calibration.source_amplitude_pa_m``) when the rig's
@@ -30,6 +38,7 @@ import numpy as np
 from common import messages as m
 from common.acoustics import MATERIALS, ArrayGeometry, TrapError, quantise, synthesize
 from common.acoustics.rest import RestCompensator
+from common.acoustics.traps import LEVEL_PARAM, PRESSURE_PARAM, check_level, drive_params
 from common.rig import RigConfig
 
 STAGE = "hologram"  # the stamp this service adds to the trace (the timing service reads it)
@@ -60,6 +69,11 @@ def params_from_message(kind: str, params: dict[str, float]) -> dict[str, Any]:
     if kind == "ib" and "iterations" in out:
         out["iterations"] = _whole(kind, "iterations", out["iterations"])
     return out
+
+
+def drive_of(params: dict[str, Any]) -> dict[str, float]:
+    """The drive parameters (``level``, ``pressure_pa``) of a command's params."""
+    return {k: v for k, v in params.items() if k in (LEVEL_PARAM, PRESSURE_PARAM)}
 
 
 class HologramBuilder:
@@ -102,6 +116,12 @@ class HologramBuilder:
                 f"trap {cmd.trap_id} '{cmd.kind}': parameter 'rest_material' = {rest!r}: "
                 f"must be one of {', '.join(MATERIALS)}"
             )
+        try:  # the drive is checked before any rest table is looked up or computed
+            drive_params(cmd.kind, self.geom, pos, drive_of(params), self.rig.array.source_pa_m)
+            if LEVEL_PARAM in params:
+                check_level(cmd.kind, params[LEVEL_PARAM])
+        except TrapError as exc:
+            raise CommandRefusedError(f"trap {cmd.trap_id}: {exc}") from exc
         return params
 
     def build(self, cmd: m.TrapCommand) -> m.Hologram:
@@ -115,9 +135,12 @@ class HologramBuilder:
             centre = np.asarray(cmd.position_m, dtype=float)
             rest = params.pop("rest_material", None)
             if rest is not None:
-                centre = self.rest.centre_for_rest(cmd.kind, MATERIALS[rest], centre)
+                centre = self.rest.centre_for_rest(cmd.kind, MATERIALS[rest], centre,
+                                                   params=drive_of(params) or None)
             self.last_centre_m = centre
             try:
+                params = drive_params(cmd.kind, self.geom, centre, params,
+                                      self.rig.array.source_pa_m)
                 phases = synthesize(cmd.kind, self.geom, centre, params)
             except TrapError as exc:
                 raise CommandRefusedError(f"trap {cmd.trap_id}: {exc}") from exc

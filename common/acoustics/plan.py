@@ -1,0 +1,76 @@
+"""The planning model's trap for each contrast, per force model: kind and drive parameters.
+
+The operator names a contrast only ("positive": PS-like, f1 > 0; "negative": PDMS-like,
+f1 < 0), never a size. The controller places the trap this table names, and the hologram
+service prepares the rest tables for the same (kind, drive) at start-up, so both read it from
+here (docs/acoustics.md §9.8-9.9).
+
+- Gor'kov (ka ≪ 1; the paper, Section III): positive contrast in the pressure null of the
+  octahedral trap, negative in a single focus, both at full level.
+- Partial-wave (valid at the particles' ka = 2-3.4): the octahedron gives PS no stable
+  equilibrium; a charge-1 vortex lifts PS by its travelling-wave force and confines it in its
+  dark core, several mm above the vortex's focus (full level). At full level a focus pushes
+  PDMS up with more than its weight everywhere near it (at 50 Pa·m its focal pressure is
+  ~1.3 MPa); it holds PDMS only when driven at a focal pressure of ~40-65 kPa, which the
+  phase-only array realises with the checkerboard carrier (``pressure_pa``,
+  :mod:`common.acoustics.traps`). :data:`NEGATIVE_FOCUS_PRESSURE_PA` is the middle (geometric
+  mean) of the band in which both of the paper's PDMS sizes (500 and 700 µm, fluid sphere
+  ρ = c = 1030) have a stable equilibrium on the axis at every trap depth 25-45 mm of the
+  workspace: PDMS 700 µm needs ≥ 38-43 kPa to be lifted, PDMS 500 µm is laterally unstable
+  above 65-71 kPa (it rises into the diverging beam, where the lateral well vanishes). At
+  53 kPa they rest 1.0-2.7 mm (500 µm) and 0.9-2.1 mm (700 µm) above the focus, the paper's
+  1.6-2.5 mm; the band allows an array amplitude 0.81-1.23 × the planned one for both sizes.
+  The figures are in docs/acoustics.md §9.9 (``python -m tools.forcecheck --level``).
+"""
+
+from __future__ import annotations
+
+from typing import TYPE_CHECKING, Any
+
+if TYPE_CHECKING:
+    from common.acoustics.gorkov import Material
+    from common.rig import MediumConfig
+
+CONTRASTS = ("positive", "negative")
+NEGATIVE_FOCUS_PRESSURE_PA = 53.0e3  # focal pressure amplitude of the PDMS focus (module doc)
+
+# contrast → trap kind, per force model (``array.force_model``)
+TRAPS_OF_MODEL: dict[str, dict[str, str]] = {
+    "gorkov": {"positive": "octahedron", "negative": "focus"},
+    "partial-wave": {"positive": "vortex", "negative": "focus"},
+}
+# contrast → the trap's drive parameters (``TrapCommand.params``), per force model
+TRAP_PARAMS_OF_MODEL: dict[str, dict[str, dict[str, float]]] = {
+    "gorkov": {"positive": {}, "negative": {}},
+    "partial-wave": {"positive": {}, "negative": {"pressure_pa": NEGATIVE_FOCUS_PRESSURE_PA}},
+}
+
+
+def planned_trap(contrast: str, force_model: str) -> tuple[str, dict[str, float]]:
+    """(kind, drive params) of the trap for ``contrast`` under ``force_model``; ValueError
+    naming the bad one."""
+    if force_model not in TRAPS_OF_MODEL:
+        raise ValueError(f"force_model = {force_model!r}: must be one of "
+                         f"{', '.join(TRAPS_OF_MODEL)}")
+    if contrast not in CONTRASTS:
+        raise ValueError(f"contrast = {contrast!r}: must be one of {', '.join(CONTRASTS)}")
+    return (TRAPS_OF_MODEL[force_model][contrast],
+            dict(TRAP_PARAMS_OF_MODEL[force_model][contrast]))
+
+
+def planned_drives(force_model: str) -> list[tuple[str, str, dict[str, Any]]]:
+    """(contrast, kind, params) of every planned trap under ``force_model`` that is driven
+    below full level (the rest tables the hologram prepares for them)."""
+    out: list[tuple[str, str, dict[str, Any]]] = []
+    for contrast in CONTRASTS:
+        kind, params = planned_trap(contrast, force_model)
+        if params:
+            out.append((contrast, kind, params))
+    return out
+
+
+def contrast_of(material: Material, medium: MediumConfig) -> str:
+    """"negative" when the sphere is more compressible than the medium (Gor'kov's
+    f1 = 1 − κ_p/κ_0 < 0, κ_0 = 1/(ρ0 c0²): PDMS), else "positive" (PS)."""
+    kappa0 = 1.0 / (medium.density_kg_m3 * medium.sound_speed_m_s**2)
+    return "negative" if material.compressibility_1_pa > kappa0 else "positive"
