@@ -47,7 +47,7 @@ from services.simulator.twin import Twin
 def terminal_speed_m_s(tw: Twin) -> float:
     """The particle's settling speed (m/s, > 0 sinking): β(v) v = W with the twin's
     Schiller-Naumann drag β (fixed point, converges in a few iterations at Re ≲ 20)."""
-    w = float(-tw.body.net_weight_n()[2])
+    w = float(-tw.body.net_weight_n[2])
     v = 0.0
     for _ in range(50):
         v = w / tw.body.drag_coefficient_n_s_m(v)
