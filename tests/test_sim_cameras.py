@@ -72,3 +72,20 @@ def test_frame_loss_rate_and_determinism() -> None:
     b = world()[1].shoot(pair.scene(tw), np.random.default_rng(9))
     for sa, sb in zip(a, b, strict=True):
         np.testing.assert_array_equal(sa.image, sb.image)
+
+
+def test_the_two_frames_rendered_on_two_threads_are_the_sequential_renders() -> None:
+    """``shots`` renders V on a worker thread with the draws made in the old order first:
+    the frames are those of one-camera-at-a-time rendering with the same random stream."""
+    from services.simulator.render import render_frame
+
+    tw, pair = world("imaging.debris=2")
+    tw.drop(np.asarray(RIG.calibration_prior.reference_xyz_m), np.array([0.0, 0.0, -0.01]))
+    scene = pair.scene(tw)
+    shots = list(pair.shots(scene, np.random.default_rng(4), reuse=True))
+    rng = np.random.default_rng(4)
+    for shot in shots:
+        ref = render_frame(pair.cameras[shot.camera], scene, rng)
+        np.testing.assert_array_equal(shot.image, ref)
+        assert shot.raw is not None and bytes(shot.raw) == ref.tobytes()
+    pair.close()

@@ -113,3 +113,16 @@ def test_save_and_load_round_trip(sim, tmp_path):
     cv2.imwrite(str(tmp_path / "bg.png"), np.clip(bg.image, 0, 255).astype(np.uint8))
     png = BackgroundModel.load(tmp_path / "bg.png")
     assert np.abs(png.image - bg.image).max() <= 0.5 + 1e-3
+
+
+def test_blended_leaves_the_model_in_use_alone(sim):
+    rng = np.random.default_rng(7)
+    bg = BackgroundModel.from_frames([render_frame(sim, Scene(), rng).copy() for _ in range(3)])
+    before, gain = bg.image.copy(), bg.track_gain(render_frame(sim, Scene(), rng))
+    bright = np.full(bg.shape, 250, dtype=np.uint8)
+    new = bg.blended(bright, alpha=0.5)
+    np.testing.assert_array_equal(bg.image, before)
+    assert bg.gain == gain and new.gain == 1.0
+    bg.blend(bright, alpha=0.5)
+    np.testing.assert_array_equal(bg.image, new.image)
+    np.testing.assert_array_equal(bg.low, new.low)

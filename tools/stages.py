@@ -4,12 +4,12 @@ Every message that descends from a camera trigger carries the trigger's trace, a
 adds its stamp (docs/timing.md). The gateway's ``Applied`` ends the chain, so its trace holds
 the whole way of one trap command: ``capture`` → ``readout_end`` → ``transfer_end`` (the
 camera model's sensor readout and GigE transfer, with a timed camera model) → ``simulator``
-(published when the camera would deliver it) →
-``camera`` (detection published) → ``locator`` → ``controller`` (trap command) → ``hologram``
-→ ``gateway`` (hologram received) → ``can_tx`` (first frame handed to the bus) → ``commit``
-(every board confirmed). A pair of cameras leaves two stamps per camera stage; the later one
-counts (the locator waits for both). :class:`StageLog` collects one sample per interval per
-``Applied`` and, for the CAN part, the wire-time model of the same hologram
+(published when the camera would deliver it) → ``camera_rx`` (the frame reached the camera
+service) → ``camera`` (detection published) → ``locator`` → ``controller`` (trap command) →
+``hologram`` → ``gateway`` (hologram received) → ``can_tx`` (first frame handed to the bus) →
+``commit`` (every board confirmed). A pair of cameras leaves two stamps per camera stage;
+the later one counts (the locator waits for both). :class:`StageLog` collects one sample per
+interval per ``Applied`` and, for the CAN part, the wire-time model of the same hologram
 (:func:`common.can.simbus.model_transfer_s`), so the emulated bus is held to the model.
 
 Used by the trial runner (``tools/trials.py``: per-stage medians and p90 in its JSON and
@@ -32,7 +32,8 @@ from common.can.wiretime import BusTiming
 from common.rig import RigConfig
 
 #: The stamps of a trap command's way, in order.
-STAGES = ("capture", "readout_end", "transfer_end", "simulator", "camera", "locator",
+STAGES = ("capture", "readout_end", "transfer_end", "simulator", "camera_rx", "camera",
+          "locator",
           "controller", "hologram", "gateway", "can_tx", "commit")
 #: What a real rig would not have, per interval (the rest runs as it would on the rig).
 SIMULATED = {
@@ -40,6 +41,8 @@ SIMULATED = {
     "transfer_end → simulator": "rendering late for the camera model's delivery time",
     "simulator → camera": "the frame's way over Zenoh shared memory (a camera driver "
                           "delivers instead); the detection in it is real work",
+    "simulator → camera_rx": "the frame's way over Zenoh shared memory (a camera driver "
+                             "delivers instead)",
     "can_tx → commit": "the emulated bus (FPGA emulator + Python CAN server)",
 }
 #: Sample names besides the intervals.

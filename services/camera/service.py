@@ -19,7 +19,10 @@ full-sensor canvas, so every detection is in full-sensor pixels whatever the off
 
 The background model starts from ``background.file`` or, without one, from the first frame
 (grey closing, robust to the particle), and then folds in a frame every
-``background.blend_period_s`` outside the particle's region. Frames of the wrong size, type
+``background.blend_period_s`` outside the particle's region. Previews and blends run on a
+thread of their own (``chores``, newest wins), never in the frame loop: a blended model is
+taken at the next frame. Frames are decoded without copying their pixels
+(``sources/framewire.py``). Frames of the wrong size, type
 or time are refused and counted (``refused_frames``); undecodable messages are counted by
 the runtime (``refused``). A source that fails is disconnected, reported in the status
 (state ``reconnecting`` / ``no frames``) and reconnected every ``reconnect_s``.
@@ -30,6 +33,7 @@ from __future__ import annotations
 import argparse
 import collections
 import time
+from dataclasses import replace
 from typing import Any
 
 import numpy as np
@@ -50,6 +54,7 @@ from services.camera.sources.base import (
     SourceUnavailableError,
 )
 from services.camera.sources.files import FilesSource
+from services.camera.sources.framewire import decode_frame
 from services.camera.sources.genicam import GenICamSource
 from services.camera.sources.opencv import OpenCVSource
 from services.camera.sources.simulator import SimulatorSource
@@ -59,6 +64,7 @@ from services.camera.vision.feature import Feature, SizePrior
 from services.camera.vision.paper import PaperDetector
 
 STAGE = "camera"  # the stamp this service adds to each trace
+STAGE_RX = "camera_rx"  # the frame arrived (before decoding)
 
 
 class CameraService(Service):
@@ -109,6 +115,7 @@ class CameraService(Service):
         self.canvas = FrameCanvas()
         self._canvas_stale = True
         self._period_s = 1.0 / self.rig.camera.fps  # measured between consecutive captures
+        self._blended: BackgroundModel | None = None  # from the chores thread, not yet in use
         self._last_capture_ns = 0
 
     # -- setup ----------------------------------------------------------------------------
@@ -137,7 +144,28 @@ class CameraService(Service):
             self.subscribe(self.keys.topic("locator", Topic.STATE), m.ParticleState,
                            self.on_locator_state)
         self.source = self.make_source()
+        # preview and background blending run beside the frame loop, not in it: a full
+        # frame's blend (~15-30 ms) or JPEG (~5-10 ms) would hold up the next frame's t_dip
+        self.chores = self.latest_slot(on_drop=lambda: self.count("chores_skipped"))
+        self.spawn_thread(self.chores_loop, f"chores-{self.camera}")
         self.spawn_thread(self.frame_loop, f"frames-{self.camera}")
+
+    def decode_sample(self, sample: Any, expected: type | tuple[type, ...]) -> Any:
+        """Frames are decoded without copying their pixels (``sources/framewire.py``: the
+        same validation, the image a view of the payload); other messages as usual."""
+        if expected is not m.CameraFrame:
+            return super().decode_sample(sample, expected)
+        self.count("in")
+        t_rx = time.time_ns()
+        if sample.payload.as_shm() is not None:
+            self.count("frames_shm")  # came through Zenoh shared memory
+        try:
+            msg = decode_frame(sample.payload.to_bytes(), sample.encoding)
+            # when the frame reached this process (transport vs detection in the traces)
+            return replace(msg, trace=msg.trace.stamped(STAGE_RX, t_ns=t_rx))
+        except m.MessageError as exc:
+            self.error(f"refused message on {sample.key_expr}: {exc}", counter="refused")
+            return None
 
     def on_locator_state(self, msg: m.ParticleState) -> None:
         """The locator tracks the particle (its state arrived now)."""
@@ -201,6 +229,9 @@ class CameraService(Service):
         img = frame.image
         self.count("frames")
         window = frame.is_window(self.rig.camera.width, self.rig.camera.height)
+        if self._blended is not None:  # the chores thread folded a frame in: use it now
+            self.background, self._blended = self._blended, None
+            self._canvas_stale = True
         if window:
             if self.background is None:  # a window cannot start a background: full frames
                 self.count("windows_without_background")
@@ -244,15 +275,17 @@ class CameraService(Service):
         self.t_dip_ms.append(t_dip * 1e-6)
         self.last_feature, self.last_trigger = feature, frame.trace.trigger_id
         mono = time.monotonic()
-        if cfg.preview.period_s > 0 and mono - self._last_preview >= cfg.preview.period_s:
-            self._last_preview = mono
-            self.publish_preview(img, feature, frame.trace.trigger_id)
-        if not window and cfg.background.blend_period_s > 0 and mono - self._last_blend >= (
-            cfg.background.blend_period_s
-        ):
-            self._last_blend = mono
-            self.blend_background(img, feature)
-            self._canvas_stale = True
+        preview = cfg.preview.period_s > 0 and mono - self._last_preview >= cfg.preview.period_s
+        blend = not window and cfg.background.blend_period_s > 0 and (
+            mono - self._last_blend >= cfg.background.blend_period_s)
+        if preview or blend:
+            if preview:
+                self._last_preview = mono
+            if blend:
+                self._last_blend = mono
+            # a window frame's canvas is redrawn by the next window: the preview gets a copy
+            shown = img.copy() if (preview and window) else img
+            self.chores.put((shown, feature, frame.trace.trigger_id, preview, blend))
         if cfg.roi.enabled:
             self.follow(feature, frame.capture_ns)
         return feature
@@ -283,16 +316,35 @@ class CameraService(Service):
         self.preview_pub.put(m.Preview(camera=self.camera, jpeg=jpeg, width=w // cfg.preview.scale,
                                        height=h // cfg.preview.scale, trigger_id=trigger_id))
 
+    def chores_loop(self) -> None:
+        """Previews and background blends of the frames the frame loop hands over (newest
+        wins): beside the frame loop, so that neither delays a detection."""
+        while not self.stop_event.is_set():
+            ok, item = self.chores.take(timeout=0.2)
+            if not ok:
+                continue
+            img, feature, trigger_id, preview, blend = item
+            try:
+                if preview:
+                    self.publish_preview(img, feature, trigger_id)
+                if blend:
+                    self.blend_background(img, feature)
+            except Exception as exc:  # a chore must not stop the camera
+                self.log.exception("chores of frame %d failed", trigger_id)
+                self.error(f"chores of frame {trigger_id} failed: {type(exc).__name__}: {exc}")
+
     def blend_background(self, img: np.ndarray, feature: Feature) -> None:
         """Fold the frame into the background outside the particle (2 diameters around it,
-        or the whole search region when the track is uncertain)."""
-        assert self.background is not None
+        or the whole search region when the track is uncertain). The blended model is a new
+        one that the frame loop takes at its next frame (the one in use is not touched)."""
+        current = self.background
+        assert current is not None
         exclude = []
         if feature.found and feature.u is not None and feature.v is not None:
             r = int(2 * max(feature.diameter_px, self.prior.max_px))
             exclude.append((max(int(feature.u) - r, 0), max(int(feature.v) - r, 0),
                             int(feature.u) + r, int(feature.v) + r))
-        self.background.blend(img, self.cfg.background.alpha, exclude)
+        self._blended = current.blended(img, self.cfg.background.alpha, exclude)
         self.count("background_blends")
 
     # -- status -------------------------------------------------------------------------

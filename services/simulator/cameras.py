@@ -21,9 +21,11 @@ pinhole optics about the paper's J) and :mod:`.render` (the microscope-shadow re
 from __future__ import annotations
 
 import collections
+import concurrent.futures
 import heapq
 import math
 import threading
+from collections.abc import Iterator
 from dataclasses import dataclass
 from typing import Any
 
@@ -31,6 +33,7 @@ import numpy as np
 
 from common import messages as m
 from common.rig import CameraConfig, RigConfig, Roi
+from services.simulator.framewire import image_buffer
 from services.simulator.optics import CAMERA_NAMES, make_true_cameras
 from services.simulator.render import (
     Distractor,
@@ -40,6 +43,7 @@ from services.simulator.render import (
     Scene,
     SimCamera,
     make_sim_camera,
+    noise_window,
     random_distractors,
     render_frame,
 )
@@ -62,11 +66,14 @@ def render_settings(imaging: ImagingSpec) -> RenderSettings:
 
 @dataclass
 class Shot:
-    """One camera's outcome for one trigger: the image, or None when the frame was lost."""
+    """One camera's outcome for one trigger: the image, or None when the frame was lost;
+    ``raw`` is the bytearray behind the image when it was rendered into one (the publisher
+    sends those bytes without packing a copy)."""
 
     camera: str
     image: np.ndarray | None
     roi: Roi | None = None
+    raw: bytearray | None = None
 
 
 def roi_from_request(model: CameraConfig, req: m.RoiRequest) -> Roi | None:
@@ -202,9 +209,9 @@ class CameraPair:
         }
         self.distractors: tuple[Distractor, ...] = ()
         # a ring of full-frame buffers per camera: a frame waits for its delivery (≈ 110 ms
-        # for a full GC2450 frame) while the next ones are rendered
-        self._buffers = {name: [np.empty(cam.shape, dtype=np.uint8)
-                                for _ in range(self.BUFFERS)]
+        # for a full GC2450 frame) while the next ones are rendered; bytearrays, so that the
+        # publisher copies the pixels into shared memory without packing them first
+        self._buffers = {name: [image_buffer(*cam.shape) for _ in range(self.BUFFERS)]
                          for name, cam in self.cameras.items()}
         self._next_buffer = 0
         self.timelines = {name: SensorTimeline(rig.camera) for name in self.cameras}
@@ -212,6 +219,7 @@ class CameraPair:
         self.rate_caps_hz: dict[str, float] = dict.fromkeys(self.cameras, 0.0)
         self._pending: dict[str, m.RoiRequest] = {}
         self._lock = threading.Lock()
+        self._pool: concurrent.futures.ThreadPoolExecutor | None = None  # renders V's frame
 
     # -- regions of interest and the trigger rate -----------------------------------------
     def request_roi(self, req: m.RoiRequest) -> None:
@@ -289,19 +297,60 @@ class CameraPair:
         only in its ROI (``rois``, default: the ROIs in effect). With ``reuse`` full frames
         live in buffers of this pair (saves a fresh 5 MB allocation per frame), a ring of
         :data:`BUFFERS`: an image stays valid until that many more renders."""
+        return list(self.shots(scene, rng, reuse, rois))
+
+    def shots(
+        self, scene: Scene, rng: np.random.Generator, reuse: bool = False,
+        rois: dict[str, Roi | None] | None = None,
+    ) -> Iterator[Shot]:
+        """:meth:`shoot` one camera at a time, H then V: the caller can publish H's frame
+        while V's is still rendering. The random draws (frame lost, noise window) are made
+        in the same order as before, H's then V's, before anything is rendered; V's frame
+        renders on a worker thread of the pair while H's renders on the caller's (the
+        renderer's array work runs without the GIL), so both are ready about when one
+        would be."""
         rois = self.rois if rois is None else rois
         k = self._next_buffer
         self._next_buffer = (k + 1) % self.BUFFERS
-        shots = []
+        jobs: list[tuple[str, Any]] = []
         for name, cam in self.cameras.items():
             if self.imaging.frame_drop_rate > 0 and rng.random() < self.imaging.frame_drop_rate:
-                shots.append(Shot(name, None))
+                jobs.append((name, None))
                 continue
-            roi = rois.get(name)
-            if roi is not None:
-                img = render_frame(cam, scene, rng, window=roi.window)
+            jobs.append((name, noise_window(cam, rng)))
+        pending = {}
+        for name, noise_at in jobs[1:]:
+            if noise_at is not None:
+                pending[name] = self._worker().submit(self._render, name, scene, rois.get(name),
+                                                      reuse, k, noise_at)
+        for i, (name, noise_at) in enumerate(jobs):
+            if noise_at is None:
+                yield Shot(name, None)
+            elif i == 0:
+                yield self._render(name, scene, rois.get(name), reuse, k, noise_at)
             else:
-                out = self._buffers[name][k] if reuse else None
-                img = render_frame(cam, scene, rng, out=out)
-            shots.append(Shot(name, img, roi))
-        return shots
+                yield pending[name].result()
+
+    def _render(self, name: str, scene: Scene, roi: Roi | None, reuse: bool, k: int,
+                noise_at: tuple[int, int]) -> Shot:
+        """One camera's frame of ``scene`` in ``roi`` (None: the full sensor)."""
+        cam = self.cameras[name]
+        if roi is not None:
+            raw, out = image_buffer(roi.height, roi.width)
+            img = render_frame(cam, scene, None, out=out, window=roi.window, noise_at=noise_at)
+        else:
+            raw, out = self._buffers[name][k] if reuse else image_buffer(*cam.shape)
+            img = render_frame(cam, scene, None, out=out, noise_at=noise_at)
+        return Shot(name, img, roi, raw)
+
+    def _worker(self) -> concurrent.futures.ThreadPoolExecutor:
+        if self._pool is None:
+            self._pool = concurrent.futures.ThreadPoolExecutor(
+                max_workers=1, thread_name_prefix="render-V")
+        return self._pool
+
+    def close(self) -> None:
+        """Stop the render worker (the pair renders on the caller's thread afterwards)."""
+        pool, self._pool = self._pool, None
+        if pool is not None:
+            pool.shutdown(wait=True)

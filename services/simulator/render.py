@@ -458,20 +458,32 @@ def _check_scene(scene: Scene) -> None:
             raise bad("needle", n, "tip and axis must be finite, axis non-zero")
 
 
+def noise_window(camera: SimCamera, rng: np.random.Generator) -> tuple[int, int]:
+    """The (row, column) offset of a frame's noise in the camera's noise bank: the one
+    random draw of :func:`render_frame` (draw it first to render the frame elsewhere)."""
+    m = camera.settings.noise_bank_margin_px
+    r0, c0 = (int(x) for x in rng.integers(0, m + 1, size=2))
+    return r0, c0
+
+
 def render_frame(
     camera: SimCamera,
     scene: Scene,
-    rng: np.random.Generator,
+    rng: np.random.Generator | None,
     out: np.ndarray | None = None,
     window: tuple[int, int, int, int] | None = None,
+    noise_at: tuple[int, int] | None = None,
 ) -> np.ndarray:
     """Render one mono8 frame of ``scene``: the whole sensor, (rows, columns) = (height,
     width), or only the region of interest ``window`` = (u0, v0, width, height) px, which is
     exactly that crop of the full frame for the same ``rng`` draw (the cost scales with the
     window's area: only the ROI is rendered).
 
-    ``rng`` chooses the noise window (deterministic for its seed). ``out`` may be a reused
-    uint8 buffer of the frame's shape (saves the page faults of a fresh 5 MB array).
+    ``rng`` chooses the noise window (deterministic for its seed; :func:`noise_window`),
+    unless ``noise_at`` gives the offset already drawn (then ``rng`` is not used: frames of
+    two cameras can be rendered on two threads with the draws made in order beforehand).
+    ``out`` may be a reused uint8 buffer of the frame's shape (saves the page faults of a
+    fresh 5 MB array).
     """
     _check_scene(scene)
     h, w = camera.shape
@@ -483,8 +495,14 @@ def render_frame(
         out = np.empty((wh, ww), dtype=np.uint8)
     elif out.shape != (wh, ww) or out.dtype != np.uint8:
         raise ValueError(f"out: shape {out.shape} dtype {out.dtype}: expected {(wh, ww)} uint8")
+    if noise_at is None:
+        if rng is None:
+            raise ValueError("render_frame: rng is None and no noise_at given")
+        noise_at = noise_window(camera, rng)
     m = camera.settings.noise_bank_margin_px
-    r0, c0 = (int(x) for x in rng.integers(0, m + 1, size=2))
+    r0, c0 = (int(x) for x in noise_at)
+    if not (0 <= r0 <= m and 0 <= c0 <= m):
+        raise ValueError(f"noise_at = {noise_at!r}: must lie in [0, {m}]")
     noise = camera.noise_bank[r0 : r0 + h, c0 : c0 + w]  # full-sensor coordinates
     gain = float(scene.illumination_gain)
     off = camera.noise_offset

@@ -26,7 +26,9 @@ Keys (all from ``common.keys``; ``<r>`` = ``acoustrap/<rig>``):
 
 Pacing: the physics runs in fixed steps locked to the wall clock (monotonic). At each trigger
 the physics thread takes the scene (the world at the trigger time) and hands it to a render
-thread, which renders and publishes both frames while the physics goes on; a trigger whose
+thread, which renders both frames at once (V's on a worker thread) and publishes each as
+soon as it is ready (each frame's pixels are rendered into a buffer that is copied once,
+into shared memory: ``services/simulator/framewire.py``) while the physics goes on; a trigger whose
 scene the render thread has not taken when the next one comes is dropped (latest wins,
 counted as ``frames_late``). When the physics falls behind it runs without sleeping; triggers
 more than ``max_lag_s`` late are not rendered either (``frames_late``); physics is never
@@ -55,6 +57,7 @@ from common import messages as m
 from common.keys import Topic
 from common.runtime import Service
 from services.simulator.cameras import CameraPair, DeliveryQueue
+from services.simulator.framewire import FramePublisher
 from services.simulator.scenario import load_scenario
 from services.simulator.twin import Twin, UnstableError
 
@@ -184,8 +187,9 @@ class SimulatorService(Service):
         if self.camera_pair is not None:
             self.camera_pair.new_episode(self.twin.rng["imaging"])
         shm = int(cfg.shm_mb) * 1024 * 1024
+        # frames go out through FramePublisher: the rendered bytes copied once, into SHM
         self.frame_pubs = {
-            cam: self.publisher(SERVICE, Topic.FRAME, instance=cam, shm_bytes=shm)
+            cam: FramePublisher(self.session, self.keys.topic(SERVICE, Topic.FRAME, cam), shm)
             for cam in ("H", "V")
         } if cfg.cameras else {}
         self.truth_pub = self.publisher(SERVICE, Topic.TRUTH)
@@ -227,6 +231,11 @@ class SimulatorService(Service):
         delivery = getattr(self, "delivery", None)
         if delivery is not None:
             delivery.close()
+        for pub in getattr(self, "frame_pubs", {}).values():
+            pub.undeclare()
+        pair = getattr(self, "camera_pair", None)
+        if pair is not None:
+            pair.close()
 
     # -- Zenoh handlers ----------------------------------------------------------------------
     def on_roi(self, msg: m.RoiRequest) -> None:
@@ -438,55 +447,63 @@ class SimulatorService(Service):
 
     def publish_frames(self, trigger_id: int, capture_ns: int, scene: Any,
                        plan: dict[str, Any]) -> None:
-        """Render both frames (each in its ROI); a timed frame waits in the delivery queue
-        for its camera's delivery time, an untimed one is published at once."""
+        """Render both frames (each in its ROI; V's on the pair's worker thread meanwhile):
+        an untimed frame is published as soon as it is rendered, a timed one waits in the
+        delivery queue for its camera's delivery time."""
         assert self.camera_pair is not None
-        t0, c0 = time.perf_counter(), time.thread_time()
+        c0 = time.thread_time()
         rois = {name: roi for name, (roi, _) in plan.items()}
-        shots = self.camera_pair.shoot(scene, self.twin.rng["imaging"], reuse=True, rois=rois)
-        self.render_s.add((time.perf_counter() - t0) / max(1, len(shots)))
         timed = self.rig.camera.timed
-        for shot in shots:
+        render_s, n = 0.0, 0
+        t_render = time.perf_counter()
+        for shot in self.camera_pair.shots(scene, self.twin.rng["imaging"], reuse=True,
+                                           rois=rois):
+            n += 1
+            render_s += time.perf_counter() - t_render
             if shot.image is None:
                 self.count("frames_dropped")
-                continue
-            timing = plan[shot.camera][1]
-            if timing.lost:
+            elif plan[shot.camera][1].lost:
                 self.count("frames_lost_buffer")
-                continue
-            stamps = [m.Stamp(stage="capture", host=m.HOST, t_ns=capture_ns)]
-            if timed:
-                stamps += timing.stamps(m.HOST)
-            msg = m.CameraFrame(
-                camera=shot.camera,
-                image=shot.image,
-                exposure_s=self.scenario.imaging.exposure_s,
-                trace=m.Trace(trigger_id=trigger_id, capture_ns=capture_ns, stamps=stamps),
-                offset_u=0 if shot.roi is None else shot.roi.u0,
-                offset_v=0 if shot.roi is None else shot.roi.v0,
-            )
-            if timed:
-                self.delivery.put(timing.delivered_ns, msg)
             else:
-                self.publish_frame(msg)
-        self.frame_cpu_s.add((time.thread_time() - c0) / max(1, len(shots)))
+                timing = plan[shot.camera][1]
+                stamps = [m.Stamp(stage="capture", host=m.HOST, t_ns=capture_ns)]
+                if timed:
+                    stamps += timing.stamps(m.HOST)
+                msg = m.CameraFrame(
+                    camera=shot.camera,
+                    image=shot.image,
+                    exposure_s=self.scenario.imaging.exposure_s,
+                    trace=m.Trace(trigger_id=trigger_id, capture_ns=capture_ns, stamps=stamps),
+                    offset_u=0 if shot.roi is None else shot.roi.u0,
+                    offset_v=0 if shot.roi is None else shot.roi.v0,
+                )
+                if timed:
+                    self.delivery.put(timing.delivered_ns, (msg, shot.raw))
+                else:
+                    self.publish_frame(msg, shot.raw)
+            t_render = time.perf_counter()
+        self.render_s.add(render_s / max(1, n))
+        self.frame_cpu_s.add((time.thread_time() - c0) / max(1, n))
 
-    def publish_frame(self, msg: m.CameraFrame) -> None:
-        """Publish one frame now, with the ``simulator`` stamp."""
+    def publish_frame(self, msg: m.CameraFrame, raw: bytearray | None = None) -> None:
+        """Publish one frame now, with the ``simulator`` stamp (``raw``: the bytes behind
+        ``msg.image``, sent without a packing copy)."""
         t1 = time.perf_counter()
-        self.frame_pubs[msg.camera].put(replace(msg, trace=msg.trace.stamped("simulator")))
+        self.frame_pubs[msg.camera].put(replace(msg, trace=msg.trace.stamped("simulator")), raw)
         self.publish_s.add(time.perf_counter() - t1)
+        self.count("out")
         self.count("frames_published")
 
     def delivery_loop(self) -> None:
         """Publish each timed frame when its camera delivers it (``transfer_end``)."""
         while not self.stop_event.is_set():
-            ok, due_ns, msg = self.delivery.take(time.time_ns, 0.2)
+            ok, due_ns, item = self.delivery.take(time.time_ns, 0.2)
             if not ok:
                 continue
+            msg, raw = item
             self.deliver_late_s.add((time.time_ns() - due_ns) * 1e-9)
             try:
-                self.publish_frame(msg)
+                self.publish_frame(msg, raw)
             except Exception as exc:  # a publish failure must not stop the cameras
                 self.log.exception("frame %d not published", msg.trace.trigger_id)
                 self.error(f"frame {msg.trace.trigger_id} not published: "

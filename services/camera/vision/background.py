@@ -180,17 +180,29 @@ class BackgroundModel:
         exclude: list[tuple[int, int, int, int]] | None = None,
     ) -> None:
         """B ← (1 - α) g B + α I outside the ``exclude`` boxes (u0, v0, u1, v1); gain → 1."""
+        new = self.blended(frame, alpha, exclude)
+        self.image, self.gain = new.image, new.gain
+        self._refresh_derived()
+
+    def blended(
+        self,
+        frame: np.ndarray,
+        alpha: float = 0.05,
+        exclude: list[tuple[int, int, int, int]] | None = None,
+    ) -> BackgroundModel:
+        """A new model: this one with ``frame`` folded in as :meth:`blend` does (this model
+        is not changed, so another thread may go on using it meanwhile)."""
         if not (0.0 < alpha <= 1.0):
             raise ValueError(f"background: field 'alpha' = {alpha!r}: expected (0, 1]")
         self.check_frame(frame)
+        gain = self.gain
         kept = []
         for u0, v0, u1, v1 in exclude or []:
-            kept.append(((u0, v0, u1, v1), self.image[v0:v1, u0:u1] * np.float32(self.gain)))
+            kept.append(((u0, v0, u1, v1), self.image[v0:v1, u0:u1] * np.float32(gain)))
         new = cv2.addWeighted(
-            self.image, (1.0 - alpha) * self.gain, frame.astype(np.float32), alpha, 0.0
+            self.image, (1.0 - alpha) * gain, frame.astype(np.float32), alpha, 0.0
         )
         for (u0, v0, u1, v1), old in kept:
             new[v0:v1, u0:u1] = old
-        self.image = np.maximum(new, 1.0)
-        self.gain = 1.0
-        self._refresh_derived()
+        np.maximum(new, 1.0, out=new)
+        return BackgroundModel(new, self.noise_dn, self.coarse_step)
