@@ -12,9 +12,11 @@ Used by the demo, the trial runner, the benchmarks and the multi-process tests
 
 from __future__ import annotations
 
+import atexit
 import contextlib
 import os
 import queue
+import shutil
 import signal
 import socket
 import subprocess
@@ -55,6 +57,22 @@ def wait_port(port: int, timeout: float = 10.0, proc: subprocess.Popen | None = 
 
 def _exit_on_sigterm(signum: int, _frame: Any) -> None:
     raise SystemExit(128 + signum)
+
+
+#: Set (to anything but "" or "0") to keep every rig's log directory, also of rigs that closed
+#: cleanly; by default those are removed when the program that ran them exits.
+KEEP_LOGS_ENV = "ACOUSTRAP_KEEP_LOGS"
+_clean_log_dirs: list[Path] = []
+
+
+def _remove_clean_log_dirs() -> None:
+    """At exit, remove the log directories of rigs that closed without an error (a test or
+    trial that failed keeps its logs in /tmp/acoustrap-rig-*, and says where)."""
+    for d in _clean_log_dirs:
+        shutil.rmtree(d, ignore_errors=True)
+
+
+atexit.register(_remove_clean_log_dirs)
 
 
 class Proc:
@@ -119,8 +137,13 @@ class LoopbackRig:
             raise
         return self
 
-    def __exit__(self, *exc: Any) -> None:
+    def __exit__(self, exc_type: Any, *exc: Any) -> None:
         self.close()
+        if exc_type is None and os.environ.get(KEEP_LOGS_ENV, "") in ("", "0"):
+            # logs stay readable until the program exits (a caller may still read proc.log())
+            _clean_log_dirs.append(self.tmp)
+        else:
+            print(f"rig: process logs kept in {self.tmp}", file=sys.stderr)
 
     def close(self) -> None:
         for p in reversed(self.procs):

@@ -32,7 +32,7 @@ from typing import Any, ClassVar
 
 import numpy as np
 from scipy.linalg import expm
-from scipy.stats import chi2
+from scipy.special import chdtri
 
 from common.calibration import CameraModel, solve_rows
 
@@ -239,7 +239,8 @@ class KalmanTracker:
 
     def gate(self, dim: int) -> float:
         """The χ² threshold of an innovation of ``dim`` rows."""
-        return float(chi2.ppf(self.config.gate_probability, dim))
+        # chi2.ppf(p, dim) as the inverse survival function: scipy.stats costs 1.3 s to import
+        return float(chdtri(dim, 1.0 - self.config.gate_probability))
 
     def innovation(
         self, t_ns: int, model: CameraModel, uv: np.ndarray, rows: Sequence[int]
