@@ -16,7 +16,7 @@ import pytest
 
 from common import messages as m
 from common.rig import ConfigError, Roi, load_rig
-from services.camera.roi import FrameCanvas, RoiConfig, RoiTracker
+from services.camera.roi import FrameCanvas, RoiConfig, RoiTracker, lead_periods
 from services.camera.sources.genicam import apply_roi
 from services.camera.vision.background import BackgroundModel
 from services.camera.vision.feature import Feature
@@ -276,3 +276,14 @@ def test_delivery_queue_releases_each_frame_at_its_time_earliest_first() -> None
     assert q.take(lambda: clock[0], 0.01) == (True, 1300, "late")
     q.close()
     assert q.take(lambda: clock[0], 1.0) == (False, 0, None)
+
+
+def test_a_window_is_centred_on_the_first_frame_the_request_can_reach() -> None:
+    """A window frame processed 15 ms after capture at 30 fps: the next trigger, one period
+    ahead (lead_frames); a full GC2450 frame processed 112 ms after its capture at 15 fps:
+    two periods ahead, the trigger at 66.7 ms is gone."""
+    assert lead_periods(0.015, 1 / 30, 1.0) == 1.0
+    assert lead_periods(0.112, 1 / 15, 1.0) == 2.0
+    assert lead_periods(0.065, 1 / 15, 1.0) == 2.0  # the request would miss 66.7 ms
+    assert lead_periods(0.112, 1 / 15, 3.0) == 3.0
+    assert lead_periods(math.nan, 1 / 15, 1.0) == 1.0

@@ -10,10 +10,11 @@ trigger period. :class:`RoiTracker` decides, frame by frame:
   ``acquire_frames`` consecutive frames while the locator tracks it (a ``ParticleState``
   newer than ``locator_timeout_s``; 0 = do not wait for the locator);
 - **a window** of ``width`` × ``height`` px centred on the position predicted
-  ``lead_frames`` trigger periods ahead (a request takes effect from the next trigger after
-  it arrives); the window follows the particle: it is re-centred once the prediction is more
-  than ``recentre_fraction`` of its half-size off centre, long before the particle reaches
-  its edge;
+  ``lead_frames`` trigger periods ahead, or further when the frame came late: a request
+  takes effect from the next trigger after it arrives (:func:`lead_periods`); the window
+  follows the particle: it is re-centred once the prediction is more than
+  ``recentre_fraction`` of its half-size off centre, long before the particle reaches its
+  edge;
 - **back to full frames** after ``lost_frames`` consecutive misses in the window, or when
   the locator stops tracking.
 
@@ -56,6 +57,22 @@ class RoiConfig:
     lost_frames: int = 2
     frame_rate_hz: float = 0.0
     locator_timeout_s: float = 0.5
+
+
+REQUEST_MARGIN_S = 0.003  # a request reaches the camera within this (Zenoh, one host)
+
+
+def lead_periods(age_s: float, period_s: float, lead_frames: float) -> float:
+    """How many trigger periods after a frame's capture the window asked for now is centred
+    on: ``lead_frames``, but never a trigger that fires before the request can take effect.
+    A frame processed ``age_s`` after its capture (a full GC2450 frame: ~110 ms, more than
+    one 66.7 ms period) must be predicted past the triggers already gone:
+    ⌈(age + margin) / period⌉ periods. Without that the first window of an acquisition on
+    full frames was centred one period short of the falling particle (~2 mm, 120 px at
+    30 mm/s: the edge of a 240-row window), lost, and acquisition started over."""
+    if not (period_s > 0 and math.isfinite(age_s)):
+        return lead_frames
+    return max(lead_frames, float(math.ceil((max(age_s, 0.0) + REQUEST_MARGIN_S) / period_s)))
 
 
 def centred_window(model: CameraConfig, u: float, v: float, width: int,

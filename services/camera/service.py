@@ -44,7 +44,7 @@ from common.rig import ConfigError
 from common.runtime import Service
 from services.camera.config import CameraServiceConfig
 from services.camera.preview import preview_jpeg
-from services.camera.roi import FrameCanvas, RoiTracker
+from services.camera.roi import FrameCanvas, RoiTracker, lead_periods
 from services.camera.sources.base import (
     EndOfStreamError,
     Frame,
@@ -291,12 +291,15 @@ class CameraService(Service):
         return feature
 
     def follow(self, feature: Feature, capture_ns: int) -> None:
-        """Ask for the window the tracker wants after this detection (when it changes)."""
-        ahead_s = capture_ns * 1e-9 + self.cfg.roi.lead_frames * self._period_s
+        """Ask for the window the tracker wants after this detection (when it changes),
+        centred where the particle will be at the first frame the request can reach."""
+        now = time.time_ns()
+        ahead_s = capture_ns * 1e-9 + lead_periods(
+            (now - capture_ns) * 1e-9, self._period_s, self.cfg.roi.lead_frames) * self._period_s
         pred = self.fast.predict(ahead_s) if self.cfg.mode == "fast" else None
         uv = None if pred is None else (pred[0], pred[1])
         before = self.roi.window
-        want = self.roi.update(feature, uv, time.time_ns())
+        want = self.roi.update(feature, uv, now)
         if want != before:
             self.request_window(want)
 
