@@ -24,6 +24,7 @@ the track restarts from the new measurement.
 
 from __future__ import annotations
 
+import functools
 import math
 from collections import deque
 from collections.abc import Sequence
@@ -78,11 +79,16 @@ class TrackerConfig:
     hold_accel_psd_m2_s3: float = 1e-5
 
 
+@functools.lru_cache(maxsize=128)
 def _transition(
     dt_s: float, accel_psd: float, pull_omega: float, damping: float, offset_psd: float = 0.0
 ) -> tuple[np.ndarray, np.ndarray]:
     """Exact discretisation (F, Q), 9 × 9 over [p', v, b] with p' = p − p_trap, of
     ẋ = A x + L w over ``dt_s`` (Van Loan).
+
+    Cached (read-only arrays): frames come at a fixed trigger period, so the track's step
+    repeats the same dt and the 18 × 18 matrix exponential (~0.1-0.2 ms) is computed once
+    per period, not per camera pair.
 
     A = [[0, I, 0], [−ω² I, −2ζω I, ω² I], [0, 0, 0]] (ω = 0: constant velocity, b kept);
     w: white acceleration q I on v and random walk q_b I on b.
@@ -97,7 +103,7 @@ def _transition(
         Q[:3, 3:6] = Q[3:6, :3] = accel_psd * dt_s**2 / 2.0 * I3
         Q[3:6, 3:6] = accel_psd * dt_s * I3
         Q[6:, 6:] = offset_psd * dt_s * I3
-        return F, Q
+        return _frozen(F), _frozen(Q)
     A = np.zeros((9, 9))
     A[:3, 3:6] = I3
     A[3:6, :3] = -(pull_omega**2) * I3
@@ -113,7 +119,12 @@ def _transition(
     E = expm(M * dt_s)
     F = E[9:, 9:].T
     Q = F @ E[:9, 9:]
-    return F, 0.5 * (Q + Q.T)
+    return _frozen(np.ascontiguousarray(F)), _frozen(0.5 * (Q + Q.T))
+
+
+def _frozen(a: np.ndarray) -> np.ndarray:
+    a.flags.writeable = False
+    return a
 
 
 @dataclass
