@@ -48,9 +48,10 @@ def test_summary_statistics():
     assert s["t_trans"]["p90_s"] == pytest.approx(0.12)
     text = table(recs, s)
     assert "success 4/5 (80 %)" in text and "0.250 mm" in text
-    # head, rule, rows, rule, summary (success, latency, rate, locator error), the
-    # per-stage lines; no move lines without moves
-    assert len(text.splitlines()) == 2 + len(recs) + 1 + 4 + len(
+    # head, rule, rows, rule, summary (success, latency, rate, where frames dropped,
+    # locator error), the per-stage lines; no move lines without moves
+    assert "frames dropped where: none" in text
+    assert len(text.splitlines()) == 2 + len(recs) + 1 + 5 + len(
         stages.format_lines(s["stages"]))
     assert "locator error" in text
     assert "move" not in text and s["move"]["moves"] == 0

@@ -100,6 +100,9 @@ class TrialRecord:
     real_time_factor: float | None
     duration_s: float
     stages_s: dict[str, list[float]] = field(default_factory=dict)  # tools/stages.py samples
+    # frames_dropped per service/instance.counter (simulator late, camera model buffer,
+    # cameras' and locator's stale frames)
+    frames_dropped_by: dict[str, int] = field(default_factory=dict)
     # --move-to: the carry after the hold (None when no move was asked or none was made)
     move_target_m: list[float] | None = None
     move_distance_m: float | None = None  # from where the particle was to the target
@@ -335,17 +338,22 @@ class System:
         """Frames lost so far: the simulator's dropped and late frames, those its camera
         model's frame buffer lost, and the stale frames the cameras and the locator dropped
         (status counters)."""
-        total = 0
+        return sum(self.drop_breakdown().values())
+
+    def drop_breakdown(self) -> dict[str, int]:
+        """:meth:`drop_counters` per ``service[/instance].counter`` (where frames are lost)."""
+        out: dict[str, int] = {}
         for service, inst in (("simulator", None), ("camera", "H"), ("camera", "V"),
                               ("locator", None)):
             try:
                 st = self.rig.status(service, inst, timeout=2.0)
             except TimeoutError:
                 continue
-            total += sum(v for k, v in st.counters.items()
-                         if k.startswith(("frames_dropped", "frames_late", "dropped_stale",
-                                          "frames_lost")))
-        return total
+            for k, v in st.counters.items():
+                if k.startswith(("frames_dropped", "frames_late", "dropped_stale",
+                                 "frames_lost")):
+                    out[f"{service}{'/' + inst if inst else ''}.{k}"] = int(v)
+        return out
 
     def stop(self) -> None:
         for sub in getattr(self, "_subs", []):
@@ -513,7 +521,7 @@ def run_trial(system: System, trial: int, seed: int, material: str, label: str,
     system.command("arm", material=material, strategy=strategy)
     if system.wait_state(("armed", "acquiring"), 10.0) is None:
         raise RuntimeError("the controller did not arm within 10 s")
-    dropped_before = system.drop_counters()
+    dropped_before = system.drop_breakdown()
     obs.begin_trial()
     release = system.query_sim("drop")
     t_drop = time.monotonic()
@@ -588,6 +596,9 @@ def run_trial(system: System, trial: int, seed: int, material: str, label: str,
     else:
         outcome = f"timeout in {state}"
     system.command("disarm")
+    after = system.drop_breakdown()
+    dropped = {k: v - dropped_before.get(k, 0) for k, v in after.items()
+               if v - dropped_before.get(k, 0) > 0}
     return TrialRecord(
         trial=trial, seed=seed, material=material, particle=label, diameter_m=diameter_m,
         strategy=strategy, trapped=trapped, outcome=outcome,
@@ -602,7 +613,8 @@ def run_trial(system: System, trial: int, seed: int, material: str, label: str,
         t_trans_p90_s=_p90(estimate.t_trans) if estimate else None,
         frame_to_field_p90_s=_p90(estimate.frame_to_field) if estimate else None,
         trap_commands=n_traps,
-        frames_dropped=max(0, system.drop_counters() - dropped_before),
+        frames_dropped=max(0, sum(dropped.values())),
+        frames_dropped_by=dropped,
         real_time_factor=float(np.mean(rtf)) if rtf else None,
         duration_s=end - t_start,
         stages_s=obs.stages.snapshot(),
@@ -674,6 +686,8 @@ def summarise(records: list[TrialRecord], estimate: m.TimingEstimate | None) -> 
         "real_time_factor_mean": float(np.mean(rtf)) if rtf else None,
         "real_time_factor_min": float(np.min(rtf)) if rtf else None,
         "frames_dropped": int(sum(r.frames_dropped for r in records)),
+        "frames_dropped_by": {k: int(sum(r.frames_dropped_by.get(k, 0) for r in records))
+                              for k in sorted({k for r in records for k in r.frames_dropped_by})},
         **{f"{name}_median_m": _pct([v for r in records if (v := getattr(r, f"{name}_median_m"))
                                      is not None], 50)
            for name in ("state_error", "prediction_error", "prediction_error_held")},
@@ -721,6 +735,8 @@ def table(records: list[TrialRecord], summary: dict[str, Any]) -> str:
         f"real-time factor mean {_num(s['real_time_factor_mean'], 1, '.3f')} (min "
         f"{_num(s['real_time_factor_min'], 1, '.3f')})   frames dropped {s['frames_dropped']}"
         f"   trap commands per trial {_num(s['trap_commands_mean'], 1, '.1f')}",
+        "frames dropped where: " + (", ".join(
+            f"{k} {v}" for k, v in s.get("frames_dropped_by", {}).items()) or "none"),
         f"locator error (median over trials, mm): state at capture "
         f"{_num(s.get('state_error_median_m'), 1e3)}   prediction at its time "
         f"{_num(s.get('prediction_error_median_m'), 1e3)} (p90 "
