@@ -85,6 +85,10 @@ class FailoverSystem(System):
         self.latest: m.ControllerState | None = None
         self.log: list[m.ControllerState] = []
         self.applied: list[tuple[float, m.Applied]] = []  # (monotonic s, report)
+        # called with each hologram the hologram service publishes (a case's trigger); the
+        # subscriber is declared once at start, so a case after a router restart does not
+        # depend on a new declaration reaching the hologram service in time
+        self.on_hologram: Any = None
 
     def _launch(self, service: str, *args: str, instance: str | None = None,
                 timeout: float = 60.0) -> Proc:
@@ -99,6 +103,24 @@ class FailoverSystem(System):
             k.topic("controller", Topic.STATE), self._decoder(m.ControllerState, self._on_state)))
         self._subs.append(session.declare_subscriber(
             k.topic("gateway", Topic.APPLIED), self._decoder(m.Applied, self._on_applied)))
+        self._subs.append(session.declare_subscriber(
+            k.topic("hologram", Topic.PHASES), self._hologram_published))
+
+    def _hologram_published(self, sample: Any) -> None:
+        hook = self.on_hologram
+        if hook is not None:
+            hook(sample)
+
+    def command(self, action: str, material: str = "", strategy: str = "",
+                position_m: np.ndarray | None = None) -> None:
+        """The trial runner's command, once the controller's subscriber matches again."""
+        self.wait_command_route()
+        super().command(action, material, strategy, position_m)
+
+    def wait_command_route(self, timeout_s: float = 10.0) -> bool:
+        """Until the controller's command subscriber matches our publisher again (after a
+        router or controller restart a command put too early is lost)."""
+        return wait_until(lambda: bool(self.command_pub.matching_status), timeout_s)
 
     def _on_state(self, st: m.ControllerState) -> None:
         with self.lock:
@@ -300,16 +322,18 @@ def transfer_case(system: FailoverSystem, watch_s: float, resume_s: float,
             fired.set()
             threading.Timer(0.02, os.kill, (gw.pid, signal.SIGKILL)).start()
 
-    sub = system.rig.session.declare_subscriber(
-        system.rig.keys.topic("hologram", Topic.PHASES), on)
+    system.on_hologram = on
     t_kill = time.time_ns()
     try:
         target = ref + np.array([0.0, 0.0, 3e-4])
-        system.command("move", position_m=target)
-        if not fired.wait(10.0):
-            raise RuntimeError("no hologram published after the move command")
+        for _ in range(3):  # a put is not acknowledged: send again if nothing came of it
+            system.command("move", position_m=target)
+            if fired.wait(4.0):
+                break
+        else:
+            raise RuntimeError("no hologram published after the move command (sent 3 times)")
     finally:
-        sub.undeclare()
+        system.on_hologram = None
     gw.popen.wait(10)
     emu = system.rig.status("fpga_emulator").details["arrival_ns"]
     mid = emu["begin"] > emu["commit"]  # the last BEGIN had no COMMIT: killed mid-transfer
