@@ -9,18 +9,26 @@ here (docs/acoustics.md §9.8-9.9).
   octahedral trap, negative in a single focus, both at full level.
 - Partial-wave (valid at the particles' ka = 2-3.4): the octahedron gives PS no stable
   equilibrium; a charge-1 vortex lifts PS by its travelling-wave force and confines it in its
-  dark core, several mm above the vortex's focus (full level). At full level a focus pushes
+  dark core, above the vortex's focus. At full level (50 Pa·m) PS 520 µm rests 5.5-8 mm above
+  it but PS 400 µm only at some depths, weakly (K_x ≈ 9-13 µN/m, circling in the twin) and
+  several mm from where PS 520 µm rests, so one table cannot place both. Driven at
+  :data:`POSITIVE_VORTEX_LEVEL` = 0.135 (element amplitude 6.75 Pa·m) both sizes have a stable
+  equilibrium at vortex depths 28-46 mm, 1.8-3.2 mm above the focus, within 0.17-0.28 mm of
+  each other, with K_x = 19-25 µN/m (PS 400) and 41-59 µN/m (PS 520); both stay stable from
+  level 0.09 to 0.18 (0.135 is the geometric middle of 0.09-0.2: an array 0.67-1.33 × as
+  strong as planned). At full level a focus pushes
   PDMS up with more than its weight everywhere near it (at 50 Pa·m its focal pressure is
   ~1.3 MPa); it holds PDMS only when driven at a focal pressure of ~40-65 kPa, which the
   phase-only array realises with the checkerboard carrier (``pressure_pa``,
   :mod:`common.acoustics.traps`). :data:`NEGATIVE_FOCUS_PRESSURE_PA` is the middle (geometric
-  mean) of the band in which both of the paper's PDMS sizes (500 and 700 µm, fluid sphere
-  ρ = c = 1030) have a stable equilibrium on the axis at every trap depth 25-45 mm of the
-  workspace: PDMS 700 µm needs ≥ 38-43 kPa to be lifted, PDMS 500 µm is laterally unstable
-  above 65-71 kPa (it rises into the diverging beam, where the lateral well vanishes). At
-  53 kPa they rest 1.0-2.7 mm (500 µm) and 0.9-2.1 mm (700 µm) above the focus, the paper's
-  1.6-2.5 mm; the band allows an array amplitude 0.81-1.23 × the planned one for both sizes.
-  The figures are in docs/acoustics.md §9.9 (``python -m tools.forcecheck --level``).
+  mean) of the band, 43-63 kPa, in which both of the paper's PDMS sizes (500 and 700 µm,
+  fluid sphere ρ = c = 1030; the elastic one with c_T = 30 m/s gives the same) have a stable
+  equilibrium on the axis at every focus depth 25-45 mm: PDMS 700 µm needs 40-43 kPa to be
+  lifted, PDMS 500 µm is laterally unstable above 63-70 kPa (it rises into the diverging
+  beam, where the lateral well vanishes). At 53 kPa they rest 1.8-2.7 mm (500 µm) and
+  1.0-2.0 mm (700 µm) above the focus, as the paper's 1.6-2.5 mm; the band allows the array
+  to be 0.81-1.19 × as strong as planned for both sizes (statically; the twin holds over a
+  wider range). Figures: docs/acoustics.md §9.9 (``python -m tools.drivelevel``).
 """
 
 from __future__ import annotations
@@ -33,6 +41,7 @@ if TYPE_CHECKING:
 
 CONTRASTS = ("positive", "negative")
 NEGATIVE_FOCUS_PRESSURE_PA = 53.0e3  # focal pressure amplitude of the PDMS focus (module doc)
+POSITIVE_VORTEX_LEVEL = 0.135  # drive level of the PS vortex (module doc)
 
 # contrast → trap kind, per force model (``array.force_model``)
 TRAPS_OF_MODEL: dict[str, dict[str, str]] = {
@@ -42,7 +51,8 @@ TRAPS_OF_MODEL: dict[str, dict[str, str]] = {
 # contrast → the trap's drive parameters (``TrapCommand.params``), per force model
 TRAP_PARAMS_OF_MODEL: dict[str, dict[str, dict[str, float]]] = {
     "gorkov": {"positive": {}, "negative": {}},
-    "partial-wave": {"positive": {}, "negative": {"pressure_pa": NEGATIVE_FOCUS_PRESSURE_PA}},
+    "partial-wave": {"positive": {"level": POSITIVE_VORTEX_LEVEL},
+                     "negative": {"pressure_pa": NEGATIVE_FOCUS_PRESSURE_PA}},
 }
 
 
