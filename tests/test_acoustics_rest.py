@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from dataclasses import replace
+
 import numpy as np
 import pytest
 
@@ -13,7 +15,9 @@ from common.acoustics.trapmetrics import equilibrium
 from common.rig import load_rig
 from services.hologram.core import CommandRefusedError, HologramBuilder
 
-RIG = load_rig()
+# Gor'kov-specific (the rig's default model is the partial-wave force since issue 16):
+# pinned to force_model = "gorkov".
+RIG = replace(load_rig(), array=replace(load_rig().array, force_model="gorkov"))
 GEOM = ArrayGeometry.from_rig(RIG)
 
 

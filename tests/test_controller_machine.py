@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from dataclasses import replace
+
 import numpy as np
 import pytest
 from hypothesis import given, settings
@@ -30,7 +32,9 @@ from services.controller.strategy import (
     closest_approach_m,
 )
 
-RIG = load_rig()
+# Gor'kov-specific (the rig's default model is the partial-wave force since issue 16):
+# pinned to force_model = "gorkov".
+RIG = replace(load_rig(), array=replace(load_rig().array, force_model="gorkov"))
 FRAME_NS = 66_666_667  # 15 FPS
 T0 = 1_700_000_000 * 10**9
 CENTRE = np.array([0.025, 0.025, 0.040])

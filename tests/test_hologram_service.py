@@ -124,26 +124,29 @@ def test_rest_tables_use_the_measured_array_amplitude(tmp_path, scale: float) ->
     from services.simulator.scenario import scenario_from_dict
     from services.simulator.twin import Twin
 
+    # Gor'kov-specific (the octahedron's rest tables under that model; the rig's default is the
+    # partial-wave force since issue 16)
+    rig = replace(RIG, array=replace(RIG.array, force_model="gorkov"))
     sc = scenario_from_dict({"array": {"amplitude_scale": scale, "phase_error_deg": 15.0,
                                        "amplitude_error": 0.1, "dead_fraction": 0.02,
                                        "error_seed": 17},
-                             "particle": {"material": "PS", "diameter_m": 520e-6}}, RIG)
-    a0 = RIG.array.source_pa_m
-    truth = a0 * scale * Twin(RIG, sc).field.errors.coherent_gain()
+                             "particle": {"material": "PS", "diameter_m": 520e-6}}, rig)
+    a0 = rig.array.source_pa_m
+    truth = a0 * scale * Twin(rig, sc).field.errors.coherent_gain()
     cal_path = tmp_path / "cal.json"
-    replace(load_calibration(RIG.calibration_file), array=ArrayAmplitude(
+    replace(load_calibration(rig.calibration_file), array=ArrayAmplitude(
         truth, 0.002 * truth, a0, 0.01, 30)).save(cal_path)
-    measured, where = source_amplitude_pa_m(replace(RIG, calibration_file=str(cal_path)))
+    measured, where = source_amplitude_pa_m(replace(rig, calibration_file=str(cal_path)))
     assert measured == pytest.approx(truth) and "measured" in where
-    assert source_amplitude_pa_m(RIG)[1].endswith("(not measured)")
+    assert source_amplitude_pa_m(rig)[1].endswith("(not measured)")
     errors = {}
     for name, amp in (("rig file", None), ("measured", measured)):
-        builder = HologramBuilder(RIG, source_pa_m=amp)
+        builder = HologramBuilder(rig, source_pa_m=amp)
         # 3 depths (the workspace's ends and centre) instead of 7: the same table at CENTRE
-        builder.rest = RestCompensator(RIG, builder.geom, samples=3)
+        builder.rest = RestCompensator(rig, builder.geom, samples=3)
         holo = builder.build(m.TrapCommand(trap_id=1, kind="octahedron", position_m=CENTRE,
                                            params={"rest_material": "PS"}))
-        tw = Twin(RIG, sc)
+        tw = Twin(rig, sc)
         tw.apply_levels(holo.levels, holo.bits, True, 1)
         tw.drop(CENTRE, np.zeros(3))
         tw.step(3000)

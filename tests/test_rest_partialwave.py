@@ -53,7 +53,7 @@ def test_tables_are_read_only_for_their_rig(tmp_path: Path) -> None:
     assert [(t["kind"], t["material"]) for t in doc["tables"]] == [("focus", "PDMS")]
     doc["tables"][0]["offset_m"] = [[0.0, 0.0, 1e-3]] * len(doc["tables"][0]["depth_m"])
     out.write_text(json.dumps(doc))  # a marker: what is read is the file, not a recomputation
-    gorkov = load_rig()
+    gorkov = replace(load_rig(), array=replace(load_rig().array, force_model="gorkov"))
     read = RestCompensator(gorkov, ArrayGeometry.from_rig(gorkov), tables_file=out)
     assert np.all(read.table("focus", PDMS)[1][:, 2] == 1e-3)
     other = replace(gorkov, array=replace(gorkov.array, source_pa_m=30.0))

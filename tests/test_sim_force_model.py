@@ -23,8 +23,11 @@ def twin(*overrides: str) -> Twin:
     return Twin(RIG, sc)
 
 
-def test_scenario_chooses_the_force_model_and_gorkov_stays_the_default() -> None:
-    assert twin().field.force_model == "gorkov"
+def test_scenario_chooses_the_force_model_and_partial_wave_is_the_default() -> None:
+    """The rig's model (paper.toml: partial-wave since issue 16) unless the scenario names one."""
+    assert RIG.array.force_model == "partial-wave"
+    assert twin().field.force_model == "partial-wave"
+    assert twin("array.force_model=gorkov").field.force_model == "gorkov"
     assert twin("array.force_model=partial-wave").field.force_model == "partial-wave"
 
 
@@ -50,7 +53,7 @@ def test_pdms_rests_above_a_focus_where_the_partial_wave_force_carries_its_weigh
     assert f[2] == pytest.approx(w, rel=0.02)  # it rests where the force carries the weight
     assert np.hypot(*(t.position_m - FOCUS)[:2]) < 20e-6  # on the axis
     assert 1e-3 < t.position_m[2] - FOCUS[2] < 3e-3
-    gorkov = twin(*overrides[1:])  # the same field under Gor'kov
+    gorkov = twin("array.force_model=gorkov", *overrides[1:])  # the same field, Gor'kov
     gorkov.apply_phases(phases)
     gorkov.drop(FOCUS + np.array([0.0, 0.0, 0.0025]), np.zeros(3))
     gorkov.step(int(4.0 / gorkov.dt_s))

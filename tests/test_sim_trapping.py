@@ -6,6 +6,7 @@ the equilibrium by exactly the drag it adds."""
 from __future__ import annotations
 
 import math
+from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -18,7 +19,9 @@ from common.rig import load_rig
 from services.simulator.scenario import SCENARIO_DIR, load_scenario
 from services.simulator.twin import Twin
 
-RIG = load_rig()
+# Gor'kov-specific (the rig's default model is the partial-wave force since issue 16):
+# pinned to force_model = "gorkov".
+RIG = replace(load_rig(), array=replace(load_rig().array, force_model="gorkov"))
 FOCUS = np.array([0.025, 0.025, 0.040])
 
 

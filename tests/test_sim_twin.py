@@ -3,6 +3,8 @@ the array off, determinism, streaming and the hydrophone."""
 
 from __future__ import annotations
 
+from dataclasses import replace
+
 import numpy as np
 import pytest
 
@@ -14,7 +16,9 @@ from services.simulator.hydrophone import rotation_xyz
 from services.simulator.scenario import SCENARIO_DIR, load_scenario
 from services.simulator.twin import Twin, UnstableError
 
-RIG = load_rig()
+# Gor'kov-specific (the twin's local expansion of the Gor'kov force; the rig's default model is
+# the partial-wave force since issue 16): pinned to force_model = "gorkov".
+RIG = replace(load_rig(), array=replace(load_rig().array, force_model="gorkov"))
 FOCUS = np.array([0.025, 0.025, 0.040])
 
 

@@ -21,7 +21,10 @@ tool measures, at the rig's element amplitude:
    and, with ``--elastic``, as elastic spheres (c_L 1030, c_T 30 m/s, Sylgard's shear modulus
    ~1 MPa): the stable equilibrium F = W e_z searched from the focus and from every axial
    crossing up to 8 mm above it (:func:`common.acoustics.trapmetrics.find_equilibrium`), its
-   height above the focus and K_x, K_z there.
+   height above the focus and K_x, K_z there;
+5. with ``--vortex``, **PS in a charge-1 vortex vs its level** (``vortex``): the same search,
+   up to 20 mm above the vortex's focus, for PS 400 and 520 µm at depths ``--vortex-depths``
+   and levels ``--vortex-levels``.
 
 The physics is in docs/acoustics.md §9.9.
 """
@@ -148,6 +151,31 @@ def equilibria(rig: RigConfig, geom: ArrayGeometry, amplitude: float, depths_mm:
     return rows
 
 
+def vortex(rig: RigConfig, geom: ArrayGeometry, amplitude: float, depths_mm: list[float],
+           levels_: list[float]) -> list[dict[str, Any]]:
+    """PS equilibria above a charge-1 vortex at each depth and drive level."""
+    rows = []
+    for z in depths_mm:
+        p = np.array([0.025, 0.025, 1e-3 * z])
+        for d in (400e-6, 520e-6):
+            model = make_force_model("partial-wave", Particle(PS, d), rig.medium,
+                                     geom.frequency_hz)
+            for lv in levels_:
+                ph = synthesize("vortex", geom, p, {"level": lv})
+                eq, ok = find_equilibrium(geom, ph, p, model, amplitude, 20e-3)
+                k = model.stiffness(geom, ph, eq[None], amplitude)[0]
+                ok = bool(ok and np.all(k > 0))
+                rows.append({"depth_mm": z, "diameter_um": d * 1e6, "level": lv, "stable": ok,
+                             "height_mm": float(eq[2] - p[2]) * 1e3 if ok else None,
+                             "k_x_uN_m": float(k[0]) * 1e6 if ok else None,
+                             "k_z_uN_m": float(k[2]) * 1e6 if ok else None})
+            print(f"vortex z {z:4.1f} mm PS {d * 1e6:.0f} µm: " + " ".join(
+                f"{r['level']:g}:" + (f"{r['height_mm']:+.2f} ({r['k_x_uN_m']:.0f}/"
+                                      f"{r['k_z_uN_m']:.0f})" if r["stable"] else "—")
+                for r in rows[-len(levels_):]), flush=True)
+    return rows
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="python -m tools.drivelevel",
                                  description=__doc__.splitlines()[0] if __doc__ else "")
@@ -158,6 +186,10 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--pressures", type=float, nargs="+",
                     default=[35.0, 40.0, 43.0, 48.0, 53.0, 58.0, 63.0, 66.0, 70.0],
                     help="focal pressures for the equilibria, kPa")
+    ap.add_argument("--vortex", action="store_true", help="also PS in a vortex vs its level")
+    ap.add_argument("--vortex-depths", type=float, nargs="+", default=[30.0, 40.0, 46.0])
+    ap.add_argument("--vortex-levels", type=float, nargs="+",
+                    default=[0.09, 0.12, 0.135, 0.18, 0.25, 0.5, 1.0])
     ap.add_argument("--elastic", action="store_true", help="also PDMS as an elastic sphere")
     ap.add_argument("--skip", default="", help="comma list of parts to skip: levels,lobes,"
                     "push,equilibria")
@@ -194,6 +226,8 @@ def main(argv: list[str] | None = None) -> int:
                   f"(max |F|/W {r['max_F_over_W']:.1f})")
     if "equilibria" not in skip:
         doc["equilibria"] = equilibria(rig, geom, amp, args.depths, args.pressures, args.elastic)
+    if args.vortex:
+        doc["vortex"] = vortex(rig, geom, amp, args.vortex_depths, args.vortex_levels)
     if args.json:
         args.json.write_text(json.dumps(doc, indent=1) + "\n", encoding="utf-8")
     return 0
