@@ -202,3 +202,17 @@ def test_hologram_places_the_driven_focus_below_the_target() -> None:
     with pytest.raises(CommandRefusedError, match=r"parameter 'level' = 2"):
         b.build(m.TrapCommand(trap_id=2, kind="focus", position_m=target, params={"level": 2}))
     assert params_key({"pressure_pa": 53000}) == '{"pressure_pa": 53000.0}'
+
+
+def test_trapreport_drives_the_trap_with_the_given_params() -> None:
+    """tools.trapreport --params goes through the same drive_params: the focus's |p| at the
+    command is the asked focal pressure, and Gor'kov's lift scales by level² (F ∝ |p|²)."""
+    from tools.trapreport import evaluate
+
+    pos = np.array([0.023, 0.025, 0.0375])
+    model = make_force_model("gorkov", Particle(PDMS, 500e-6), RIG.medium, GEOM.frequency_hz)
+    full, _ = evaluate(RIG, GEOM, "focus", pos, [model], A)
+    rows, _ = evaluate(RIG, GEOM, "focus", pos, [model], A, 0.0, {"pressure_pa": 53e3})
+    assert rows[0]["p_centre_pa"] == pytest.approx(53e3, rel=1e-3)
+    level = 53e3 / full[0]["p_centre_pa"]
+    assert rows[0]["lift_ratio"] == pytest.approx(full[0]["lift_ratio"] * level**2, rel=2e-3)

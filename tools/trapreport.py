@@ -18,6 +18,11 @@ valid at these particles' ka = 2-3.4; docs/acoustics.md §2, §9) at a grid of p
 - |p| at the commanded point and at the trap's foci (octahedron vertices; the focus itself;
   the ring maximum of vortex and twin).
 
+``--params JSON`` drives every trap with those parameters (``level``, or a focus's
+``pressure_pa``: :func:`common.acoustics.traps.drive_params`, at the report's element amplitude),
+e.g. ``--kinds focus --params '{"pressure_pa": 53000}'`` for the planned PDMS focus
+(docs/acoustics.md §9.9).
+
 Writes the JSON, prints the headline table (the workspace centre) and a summary, and, with
 ``--png``, pressure-amplitude slices XOY and XOZ through the trap at the workspace centre for
 every kind (like the paper's Figs. 3-4), drawn with OpenCV.
@@ -50,6 +55,8 @@ from common.acoustics.rest import ABOVE_M
 from common.acoustics.trapmetrics import assess_hold
 from common.acoustics.traps import (
     PAPER_OCTAHEDRON_DIAMETER_M,
+    TrapError,
+    drive_params,
     octahedron_vertices,
     tuned_octahedron,
 )
@@ -84,11 +91,15 @@ def evaluate(
     models: list[ForceModel],
     amplitude: float | None = None,
     above_m: float = 0.0,
+    params: dict[str, Any] | None = None,
 ) -> tuple[list[dict[str, Any]], float]:
-    """Every model (one per particle and force model) for one trap at one position at element
-    amplitude ``amplitude`` (Pa·m; None: the rig's); returns (rows, synthesis time s)."""
+    """Every model (one per particle and force model) for one trap driven with ``params``
+    at one position at element amplitude ``amplitude`` (Pa·m; None: the rig's); returns
+    (rows, synthesis time s)."""
     t0 = time.perf_counter()
-    phases = synthesize(kind, geom, pos)
+    prm = drive_params(kind, geom, pos, params, geom.source_pa_m if amplitude is None
+                       else amplitude)
+    phases = synthesize(kind, geom, pos, prm)
     t_synth = time.perf_counter() - t0
     p_c = float(abs(pressure(geom, phases, pos, amplitude)[0]))
     p_f = np.abs(pressure(geom, phases, foci_points(kind, pos), amplitude))
@@ -175,10 +186,13 @@ def _colourbar(height: int, vmax: float) -> np.ndarray:
 
 
 def slices_png(
-    geom: ArrayGeometry, kind: str, pos: np.ndarray, out: Path, step_m: float = 1e-4
+    geom: ArrayGeometry, kind: str, pos: np.ndarray, out: Path, step_m: float = 1e-4,
+    params: dict[str, Any] | None = None,
 ) -> dict[str, float]:
-    """XOY and XOZ slices of |p| through ``pos`` for ``kind``; writes ``out``; returns peaks."""
-    phases = synthesize(kind, geom, pos)
+    """XOY and XOZ slices of |p| through ``pos`` for ``kind`` (driven with ``params``);
+    writes ``out``; returns peaks."""
+    phases = synthesize(kind, geom, pos, drive_params(kind, geom, pos, params,
+                                                      geom.source_pa_m))
     ax = np.arange(-3e-3, 3e-3 + 1e-12, step_m)
     az = np.arange(-6e-3, 6e-3 + 1e-12, step_m)
     gx, gy = np.meshgrid(ax, ax, indexing="xy")  # rows: y, cols: x
@@ -297,6 +311,8 @@ def main(argv: list[str] | None = None) -> int:
                     help="comma-separated force models, shown side by side")
     ap.add_argument("--amplitude", type=float, default=None,
                     help="element amplitude Pa·m (default: the rig's array.source_pa_m)")
+    ap.add_argument("--params", default="", help="drive parameters as JSON for every trap "
+                    "(level; a focus's pressure_pa)")
     ap.add_argument("--above", type=float, default=ABOVE_M["partial-wave"] * 1e3,
                     help="partial-wave: also look for an equilibrium up to this far above the "
                          "command (mm; 0: only within 2 mm of it; Gor'kov: within 2 mm)")
@@ -322,9 +338,24 @@ def main(argv: list[str] | None = None) -> int:
         print(f"trapreport: --amplitude = {args.amplitude!r}, --above = {args.above!r}: "
               "the amplitude must be > 0 and --above ≥ 0", file=sys.stderr)
         return 2
+    try:
+        params = json.loads(args.params) if args.params else {}
+        if not isinstance(params, dict):
+            raise ValueError("expected a JSON object")
+    except ValueError as exc:
+        print(f"trapreport: --params = {args.params!r}: {exc}", file=sys.stderr)
+        return 2
     rig = load_rig(args.rig)
     geom = ArrayGeometry.from_rig(rig)
     amp = geom.source_pa_m if args.amplitude is None else float(args.amplitude)
+    for kind in kinds:
+        try:
+            synthesize(kind, geom, 0.5 * (np.array(rig.workspace.min_m)
+                                         + np.array(rig.workspace.max_m)),
+                       drive_params(kind, geom, rig.workspace.max_m, params, amp))
+        except TrapError as exc:
+            print(f"trapreport: --params: {exc}", file=sys.stderr)
+            return 2
     models = [make_force_model(n, part, rig.medium, geom.frequency_hz)
               for part in PARTICLES for n in names]
     lo, hi = np.array(rig.workspace.min_m), np.array(rig.workspace.max_m)
@@ -343,7 +374,7 @@ def main(argv: list[str] | None = None) -> int:
     for kind in kinds:
         times = []
         for pos in positions:
-            rows, ts = evaluate(rig, geom, kind, pos, models, amp, args.above * 1e-3)
+            rows, ts = evaluate(rig, geom, kind, pos, models, amp, args.above * 1e-3, params)
             results += rows
             times.append(ts)
             done += 1
@@ -370,7 +401,8 @@ def main(argv: list[str] | None = None) -> int:
         out_dir.mkdir(parents=True, exist_ok=True)
         for kind in kinds:
             path = out_dir / f"{kind}.png"
-            pictures[kind] = {"file": str(path), **slices_png(geom, kind, centre, path)}
+            pictures[kind] = {"file": str(path),
+                              **slices_png(geom, kind, centre, path, params=params)}
             print(f"wrote {path}", file=sys.stderr)
     report = {
         "models": names,
@@ -378,6 +410,7 @@ def main(argv: list[str] | None = None) -> int:
                 "ka (docs/acoustics.md §9); gravity -z",
         "rig": rig.name,
         "source_pa_m": amp,
+        "params": params,
         "above_m": args.above * 1e-3,
         "workspace_m": [list(rig.workspace.min_m), list(rig.workspace.max_m)],
         "positions_m": [[float(v) for v in p] for p in positions],
