@@ -65,11 +65,12 @@ REQUEST_MARGIN_S = 0.003  # a request reaches the camera within this (Zenoh, one
 def lead_periods(age_s: float, period_s: float, lead_frames: float) -> float:
     """How many trigger periods after a frame's capture the window asked for now is centred
     on: ``lead_frames``, but never a trigger that fires before the request can take effect.
-    A frame processed ``age_s`` after its capture (a full GC2450 frame: ~110 ms, more than
-    one 66.7 ms period) must be predicted past the triggers already gone:
-    ⌈(age + margin) / period⌉ periods. Without that the first window of an acquisition on
-    full frames was centred one period short of the falling particle (~2 mm, 120 px at
-    30 mm/s: the edge of a 240-row window), lost, and acquisition started over."""
+    A frame its camera delivered ``age_s`` after capture (a full GC2450 frame: 110 ms, more
+    than one 66.7 ms period) must be predicted past the triggers fired meanwhile:
+    ⌈(age + margin) / period⌉ periods (the margin covers the detection and the request).
+    Without that the first window of an acquisition on full frames was centred one period
+    short of a falling particle (~2 mm, 120 px at 30 mm/s: the edge of a 240-row window),
+    lost, and acquisition started over."""
     if not (period_s > 0 and math.isfinite(age_s)):
         return lead_frames
     return max(lead_frames, float(math.ceil((max(age_s, 0.0) + REQUEST_MARGIN_S) / period_s)))

@@ -287,15 +287,19 @@ class CameraService(Service):
             shown = img.copy() if (preview and window) else img
             self.chores.put((shown, feature, frame.trace.trigger_id, preview, blend))
         if cfg.roi.enabled:
-            self.follow(feature, frame.capture_ns)
+            delivered = frame.trace.stamp_of("transfer_end")
+            self.follow(feature, frame.capture_ns,
+                        0.0 if delivered is None else (delivered.t_ns - frame.capture_ns) * 1e-9)
         return feature
 
-    def follow(self, feature: Feature, capture_ns: int) -> None:
+    def follow(self, feature: Feature, capture_ns: int, delivery_s: float = 0.0) -> None:
         """Ask for the window the tracker wants after this detection (when it changes),
-        centred where the particle will be at the first frame the request can reach."""
+        centred where the particle will be at the first frame the request can reach: a frame
+        its camera delivered ``delivery_s`` after capture (the trace's ``transfer_end``; 0
+        from sources that do not say) is predicted past the triggers fired meanwhile."""
         now = time.time_ns()
         ahead_s = capture_ns * 1e-9 + lead_periods(
-            (now - capture_ns) * 1e-9, self._period_s, self.cfg.roi.lead_frames) * self._period_s
+            delivery_s, self._period_s, self.cfg.roi.lead_frames) * self._period_s
         pred = self.fast.predict(ahead_s) if self.cfg.mode == "fast" else None
         uv = None if pred is None else (pred[0], pred[1])
         before = self.roi.window
