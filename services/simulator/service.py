@@ -81,6 +81,10 @@ class SimulatorConfig:
     batch_s: simulated time advanced per hold of the world's lock (keeps queries responsive).
     wake_s: when caught up, the loop sleeps this long (or to the next trigger) and then runs
         the steps due in one batch (fewer wake-ups; the physics trails the wall clock by ≤ this).
+    render_wait_s: after a trigger the physics waits up to this long for the render thread to
+        publish the trigger's frames, then catches up (0 = no wait). The physics runs in
+        Python and holds the GIL; each of the renderer's many hand-overs of the GIL then
+        waits up to the switch interval, which made rendering both frames take 2-3× its CPU.
     """
 
     RULES: ClassVar[dict[str, Any]] = {
@@ -89,6 +93,7 @@ class SimulatorConfig:
         "resync_s": (0.01, 3600.0),
         "batch_s": (0.001, 1.0),
         "wake_s": (0.0, 0.05),
+        "render_wait_s": (0.0, 0.1),
     }
     scenario: str = "deploy/scenarios/example.toml"
     cameras: bool = True
@@ -98,6 +103,7 @@ class SimulatorConfig:
     resync_s: float = 1.0
     batch_s: float = 0.01
     wake_s: float = 0.004
+    render_wait_s: float = 0.015
 
 
 class QueryError(ValueError):
@@ -206,6 +212,8 @@ class SimulatorService(Service):
         self.period_now_s = 1.0 / self.rig.camera.fps
         # closed by the runtime on shutdown
         self.render_slot = self.latest_slot(on_drop=lambda: self.count("frames_late", 2))
+        self.rendered = threading.Event()  # the render thread published the last trigger's
+        self._render_queued = False
         self.delivery = DeliveryQueue()
 
         self.subscribe(self.keys.topic("fpga", Topic.ARRAY), m.ArrayState, self.on_array)
@@ -376,6 +384,9 @@ class SimulatorService(Service):
             if clock + 1e-12 >= next_trigger:
                 period = self.trigger(wall_origin_ns + round(next_trigger * 1e9),
                                       now - next_trigger)
+                if self._render_queued and self.cfg.render_wait_s > 0:
+                    # leave the GIL to the renderer until the frames are out (then catch up)
+                    self.rendered.wait(self.cfg.render_wait_s)
                 next_trigger += period
                 window.append((now, clock))
                 while len(window) > 2 and window[-1][0] - window[0][0] > 2.0:
@@ -426,7 +437,10 @@ class SimulatorService(Service):
         if scene is not None:
             if late_s > self.cfg.max_lag_s:
                 self.count("frames_late", len(self.frame_pubs))
+                self._render_queued = False
             else:
+                self.rendered.clear()
+                self._render_queued = True
                 self.render_slot.put((self.trigger_id, capture_ns, scene, plan))
         self.truth_pub.put(truth)
         return self.period_now_s
@@ -444,6 +458,9 @@ class SimulatorService(Service):
             except Exception as exc:  # a render or publish failure must not stop the cameras
                 self.log.exception("frame %d failed", trigger_id)
                 self.error(f"frame {trigger_id} failed: {type(exc).__name__}: {exc}")
+            finally:
+                if not self.render_slot.pending:
+                    self.rendered.set()
 
     def publish_frames(self, trigger_id: int, capture_ns: int, scene: Any,
                        plan: dict[str, Any]) -> None:
