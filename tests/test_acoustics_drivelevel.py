@@ -176,7 +176,8 @@ def test_controller_plans_a_driven_focus_for_negative_contrast_under_partial_wav
     cfg = ControllerConfig()
     assert cfg.trap_params("negative", "partial-wave") == {"pressure_pa": 53e3}
     assert cfg.trap_params("negative", "gorkov") == {}
-    assert cfg.trap_params("positive", "partial-wave") == {}
+    assert cfg.trap_params("positive", "partial-wave") == {"level": 0.135}
+    assert cfg.trap_params("positive", "gorkov") == {}
     assert planned_trap("negative", "partial-wave")[0] == "focus"
     assert contrast_of(PDMS, RIG.medium) == "negative"
     assert contrast_of(PS, RIG.medium) == "positive"
@@ -216,3 +217,20 @@ def test_trapreport_drives_the_trap_with_the_given_params() -> None:
     assert rows[0]["p_centre_pa"] == pytest.approx(53e3, rel=1e-3)
     level = 53e3 / full[0]["p_centre_pa"]
     assert rows[0]["lift_ratio"] == pytest.approx(full[0]["lift_ratio"] * level**2, rel=2e-3)
+
+
+def test_carrying_speed_follows_the_planned_traps_softness() -> None:
+    """Under the partial-wave model the planned traps' softest stiffness (≈ 19 µN/m) sets the
+    drag-limited speed v: 3πμd v (1 + 0.15 Re^0.687) = K δ, ≈ 0.75 mm/s for the 400 µm design
+    particle and δ = 0.15 mm (Stokes 0.76), instead of the Gor'kov octahedron's ~3.7 mm/s."""
+    from services.controller.carry import drag_limited_speed_m_s
+
+    cfg = ControllerConfig()
+    k_pw = cfg.move_stiffness_n_m("vortex", "partial-wave")
+    assert k_pw == cfg.move_stiffness_n_m("focus", "partial-wave") == 1.9e-5
+    assert cfg.move_stiffness_n_m("focus", "gorkov") == cfg.move_stiffness_focus_n_m
+    v = drag_limited_speed_m_s(k_pw, cfg.move_allowed_lag_m, cfg.move_design_diameter_m,
+                               RIG.medium.density_kg_m3, RIG.medium.viscosity_pa_s)
+    stokes = k_pw * cfg.move_allowed_lag_m / (3 * math.pi * RIG.medium.viscosity_pa_s
+                                              * cfg.move_design_diameter_m)
+    assert 0.9 * stokes < v <= stokes and 6e-4 < v < 8e-4  # Re ≈ 0.3: ~6 % below Stokes

@@ -14,6 +14,7 @@ import pytest
 from common import messages as m
 from common.keys import Topic
 from common.rig import load_rig
+from services.controller.config import ControllerConfig
 from tests.harness import RigProcesses, get_queue, wait_for
 
 pytestmark = pytest.mark.integration
@@ -108,7 +109,7 @@ def test_controller_arms_acquires_places_and_survives_a_dead_dependency() -> Non
         st = wait_state(states, "placing")
         assert st.attempts == 1
         cmd = wait_trap(traps)
-        assert cmd.kind == "octahedron"
+        assert cmd.kind == ControllerConfig().trap_kind("positive", load_rig().array.force_model)
         assert load_rig().in_workspace(cmd.position_m.tolist())
         np.testing.assert_allclose(cmd.position_m, pos + 2 * vel / 15 + vel * 0.15, atol=1e-12)
         assert cmd.trace.trigger_id == 13

@@ -1,19 +1,21 @@
 """End to end: the whole process set (router, CAN server, FPGA emulator, gateway, hologram,
 simulator, cameras H and V, locator, timing, controller) traps and holds a falling PS
-particle (octahedral trap) and a falling PDMS particle (focus), driven by the trial runner's
+particle and a falling PDMS particle, driven by the trial runner's
 code (``tools/trials.py``). Truth comes from the simulator's SimTruth key.
 
 A drop that is not held is retried (at most three drops per material): the paper itself
 reports a success rate above 80 %, so one drop alone would make a flaky test. What must hold
 for the drop that was trapped is checked against the contracts: the trap kind of the
-material, the particle inside the trapping zone of the applied trap, latencies measured
-through the real chain (controller stamp → commit)."""
+material under the rig's force model (partial-wave: a vortex at a drive level for PS, a focus
+at 53 kPa for PDMS; Gor'kov: octahedron and focus), the particle inside the trapping zone of
+the applied trap, latencies measured through the real chain (controller stamp → commit)."""
 
 from __future__ import annotations
 
 import pytest
 
-from services.controller.config import TRAP_OF_MATERIAL, ControllerConfig
+from common.rig import load_rig
+from services.controller.config import ControllerConfig
 from tests.harness import REPO, RigProcesses
 from tools.trials import System, material_of, run_trial
 
@@ -36,7 +38,7 @@ def trap_and_hold(system: System, scenario: str, first_seed: int) -> None:
     held = [r for r in records if r.trapped]
     assert held, f"{label}: no drop held: {[r.outcome for r in records]}"
     r = held[0]
-    kind = TRAP_OF_MATERIAL[contrast]
+    kind = ControllerConfig().trap_kind(contrast, load_rig().array.force_model)
     assert r.hold_time_s >= HOLD_S and r.time_to_trap_s is not None
     assert r.deviation_m is not None
     assert r.deviation_m < ControllerConfig().zone_radius_m(kind) * ControllerConfig().leave_factor

@@ -48,7 +48,10 @@ def carry(system: System, scenario: str, target_m: np.ndarray, first_seed: int) 
 
 
 def test_held_particles_are_carried_to_the_target() -> None:
-    with RigProcesses(rig_name=RIG) as rig:
+    # Gor'kov-specific: the controller's carrying speed limit is designed on the Gor'kov traps'
+    # stiffness (move_stiffness_*); under the partial-wave default the planned traps are
+    # 5-250× softer and carry at the slower speed of ControllerConfig.move_stiffness_n_m
+    with RigProcesses(rig_name=RIG, rig_set=["array.force_model=gorkov"]) as rig:
         system = System(rig, SCENARIOS / "move_ps520.toml", [])
         try:
             system.start()

@@ -24,7 +24,9 @@ from pathlib import Path
 import pytest
 
 from common import messages as m
+from common.acoustics.plan import TRAPS_OF_MODEL
 from common.keys import Keys, Topic
+from common.rig import load_rig
 from common.zsession import loopback_endpoint, open_session
 from tests.harness import REPO, Proc, free_port, get_queue, wait_for
 
@@ -142,7 +144,8 @@ def test_rig_sh_all_sim_then_ctl_and_zenoh_cli_operate_it(tmp_path: Path) -> Non
             subprocess.run([*z, '{"action": "arm", "material": "positive"}'], check=True,
                            timeout=60, capture_output=True)
             armed = _wait_state(states, "armed")
-            assert "positive contrast → octahedron trap" in armed.reason
+            kind = TRAPS_OF_MODEL[load_rig().array.force_model]["positive"]
+            assert f"positive contrast → {kind} trap" in armed.reason
             subprocess.run([*z, '{"action": "disarm"}'], check=True, timeout=60,
                            capture_output=True)
             assert _wait_state(states, "idle").reason == "disarmed by operator: array off"

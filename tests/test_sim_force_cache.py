@@ -1,13 +1,16 @@
 """The twin's first-order force model about a rest point (services/simulator/twin.py): a held
 particle stops costing force evaluations, rests where the exact force puts it, and the model
-is dropped when the field changes or the particle leaves its ball."""
+is dropped when the field changes or the particle leaves its ball. The focus is driven as the
+controller plans it for PDMS under the rig's model (partial-wave: 53 kPa, docs/acoustics.md
+§9.9; a full-level focus pushes PDMS out of the workspace under that force)."""
 
 from __future__ import annotations
 
 import numpy as np
 import pytest
 
-from common.acoustics.traps import synthesize
+from common.acoustics.plan import planned_trap
+from common.acoustics.traps import drive_params, synthesize
 from common.rig import load_rig
 from services.simulator import twin as twin_mod
 from services.simulator.scenario import SCENARIO_DIR, load_scenario
@@ -16,11 +19,18 @@ from services.simulator.twin import Twin
 FOCUS = np.array([0.025, 0.025, 0.040])
 
 
+def focus_phases(tw: Twin, point: np.ndarray) -> np.ndarray:
+    """The planned negative-contrast focus at ``point`` (the rig's model's drive)."""
+    kind, prm = planned_trap("negative", tw.rig.array.force_model)
+    return synthesize(kind, tw.geom, point, drive_params(kind, tw.geom, point, prm,
+                                                         tw.geom.source_pa_m))
+
+
 def held_twin() -> Twin:
     rig = load_rig()
     sc = load_scenario(SCENARIO_DIR / "pdms700.toml", rig, ["streaming.enabled=false"])
     tw = Twin(rig, sc)
-    tw.apply_phases(synthesize("focus", tw.geom, FOCUS))
+    tw.apply_phases(focus_phases(tw, FOCUS))
     tw.drop(FOCUS + np.array([0.0002, 0.0, 0.002]), np.zeros(3))
     return tw
 
@@ -58,7 +68,7 @@ def test_a_new_hologram_or_leaving_the_ball_drops_the_model() -> None:
     tw = held_twin()
     tw.step(3000)
     assert tw._linear is not None
-    tw.apply_phases(synthesize("focus", tw.geom, FOCUS + np.array([0.0, 0.0, 0.001])))
+    tw.apply_phases(focus_phases(tw, FOCUS + np.array([0.0, 0.0, 0.001])))
     assert tw._linear is None
     evals = tw.force_evaluations
     tw.step(10)  # moving towards the new focus: exact evaluations

@@ -15,8 +15,9 @@ import pytest
 from common import messages as m
 from common.acoustics.field import pressure
 from common.acoustics.geometry import ArrayGeometry
+from common.acoustics.plan import planned_trap
 from common.acoustics.quantise import dequantise, quantise
-from common.acoustics.traps import synthesize
+from common.acoustics.traps import drive_params, synthesize
 from common.keys import Topic
 from common.rig import load_rig
 from services.simulator.client import SimulatorClient, SimulatorError
@@ -86,9 +87,14 @@ def test_simulator_service_end_to_end() -> None:
         assert t.present and np.allclose(t.position_m, FOCUS + np.array([0.0, 0.0, 0.005]))
         wait_for(lambda: sim.truth().position_m[2] < FOCUS[2] + 0.004, 5.0, "particle falling")
 
-        # the FPGA boards commit a focus at FOCUS: the particle is caught near it
+        # the FPGA boards commit a focus at FOCUS driven as the controller plans it for PDMS
+        # (partial-wave default: a 53 kPa focal pressure, common.acoustics.plan): the particle
+        # is caught above it (1.6 mm for PDMS 700 µm at z = 40 mm, docs/acoustics.md §9.9)
         geom = ArrayGeometry.from_rig(rig_cfg)
-        levels = quantise(synthesize("focus", geom, FOCUS), 8).reshape(geom.ny, geom.nx)
+        kind, prm = planned_trap("negative", rig_cfg.array.force_model)
+        levels = quantise(synthesize(kind, geom, FOCUS, drive_params(
+            kind, geom, FOCUS, prm, geom.source_pa_m)), 8).reshape(geom.ny, geom.nx)
+        rest_z = FOCUS[2] + (1.6e-3 if prm else 0.0)
         rig.wait_subscribers(k.topic("fpga", Topic.ARRAY))
         rig.put(k.topic("fpga", Topic.ARRAY), m.ArrayState(
             trap_id=7, levels=levels, bits=8, enabled=True, commit_ns=time.time_ns()))
@@ -97,7 +103,7 @@ def test_simulator_service_end_to_end() -> None:
         def held() -> m.SimTruth | None:
             t = sim.truth()
             ok = (t.sim_time_s > 1.0 and np.hypot(*(t.position_m - FOCUS)[:2]) < 50e-6
-                  and abs(t.position_m[2] - FOCUS[2]) < 1.5e-3
+                  and abs(t.position_m[2] - rest_z) < 1.0e-3
                   and np.linalg.norm(t.velocity_m_s) < 1e-3)
             return t if ok else None
 

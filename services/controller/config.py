@@ -49,6 +49,7 @@ class ControllerConfig:
         "servo_period_s": (0.0, 10.0),
         "move_stiffness_octahedron_n_m": (1e-9, 10.0),
         "move_stiffness_focus_n_m": (1e-9, 10.0),
+        "move_stiffness_partial_wave_n_m": (1e-9, 10.0),
         "move_design_diameter_m": (1e-6, 0.01),
         "move_allowed_lag_m": (1e-6, 0.005),
         "move_max_step_m": (1e-6, 0.005),
@@ -143,6 +144,11 @@ class ControllerConfig:
     # hologram (p90 of t_trans), is at most move_max_step_m; and v ≤ move_max_speed_m_s.
     move_stiffness_octahedron_n_m: float = 1.0e-4
     move_stiffness_focus_n_m: float = 4.9e-3
+    # Under the partial-wave model (the rig's default since issue 16) the planned traps are
+    # driven below full level and much softer: the softest stiffness of the planned vortex
+    # (level 0.135) on PS 400 µm and of the planned focus (53 kPa) on PDMS 500 µm at their rest
+    # points is ≈ 19 µN/m (docs/acoustics.md §9.9), so carrying runs at ≈ 0.8 mm/s.
+    move_stiffness_partial_wave_n_m: float = 1.9e-5
     move_design_diameter_m: float = 400e-6
     move_allowed_lag_m: float = 1.5e-4
     move_max_step_m: float = 3.0e-4
@@ -226,8 +232,11 @@ class ControllerConfig:
         """Where the servo expects the particle below the trap centre (0 when compensated)."""
         return 0.0 if self.rest_compensation else self.servo_sag_m
 
-    def move_stiffness_n_m(self, kind: str) -> float:
-        """The design stiffness (N/m) of a trap kind for the carrying speed limit."""
+    def move_stiffness_n_m(self, kind: str, force_model: str = "gorkov") -> float:
+        """The design stiffness (N/m) of a trap kind under the rig's ``force_model`` for the
+        carrying speed limit."""
+        if force_model == "partial-wave":
+            return self.move_stiffness_partial_wave_n_m
         return self.move_stiffness_focus_n_m if kind == "focus" else (
             self.move_stiffness_octahedron_n_m)
 

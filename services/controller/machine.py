@@ -554,7 +554,8 @@ class TrappingMachine:
         path = Path(np.vstack([start, waypoints, np.asarray(cmd.position_m, float)]))
         latency = Latency.of(self.estimate, self.rig)
         lim = speed_limit_m_s(
-            self.cfg.move_stiffness_n_m(trap.kind), self.cfg.move_allowed_lag_m,
+            self.cfg.move_stiffness_n_m(trap.kind, self.rig.array.force_model),
+            self.cfg.move_allowed_lag_m,
             self.cfg.move_design_diameter_m, self.rig.medium.density_kg_m3,
             self.rig.medium.viscosity_pa_s, self.cfg.move_max_step_m,
             latency.t_trans_p90_s, cap)
