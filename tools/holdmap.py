@@ -247,13 +247,23 @@ def _work(job: Job) -> dict[str, Any]:
 
 
 def footprint_targets(rig: RigConfig, radii_mm: list[float], azimuths_deg: list[float],
-                      depths_mm: list[float]) -> list[tuple[str, np.ndarray]]:
+                      depths_mm: list[float], corners: bool = False,
+                      points_mm: list[tuple[float, float]] | None = None
+                      ) -> list[tuple[str, np.ndarray]]:
     """(label, target m) at each radius along each azimuth from the array axis, at each depth,
-    kept when inside the workspace (r = 0 once per depth)."""
+    kept when inside the workspace (r = 0 once per depth); with ``corners`` also the four
+    corners of the workspace's x-y footprint, and each (x, y) of ``points_mm``."""
     axis = np.array([rig.array.nx, rig.array.ny]) * rig.array.pitch_m / 2
     lo, hi = np.asarray(rig.workspace.min_m), np.asarray(rig.workspace.max_m)
+    extra = [tuple(1e-3 * np.asarray(p)) for p in (points_mm or [])]
+    if corners:
+        extra += [(x, y) for x in (lo[0], hi[0]) for y in (lo[1], hi[1])]
     out = []
     for z in depths_mm:
+        for x, y in extra:
+            d = np.array([x, y]) - axis
+            out.append((f"({1e3 * x:g}, {1e3 * y:g}) r{1e3 * np.hypot(*d):.1f} z{z:g}",
+                        np.array([x, y, 1e-3 * z])))
         for r in radii_mm:
             for az in ([0.0] if r == 0 else azimuths_deg):
                 xy = axis + 1e-3 * r * np.array([math.cos(math.radians(az)),
@@ -359,7 +369,9 @@ def build_jobs(args: argparse.Namespace, rig: RigConfig, kind: str,
     """The hold and catch runs of the grid, then the carries."""
     jobs: list[Job] = []
     catch_top = None if args.catch_from_mm is None else (0.0, 0.0, 1e-3 * args.catch_from_mm)
-    for label, p in footprint_targets(rig, args.radii, args.azimuths, args.depths):
+    points = [tuple(float(v) for v in t.split(",")) for t in args.points]
+    for label, p in footprint_targets(rig, args.radii, args.azimuths, args.depths,
+                                      args.corners, points):
         t = (float(p[0]), float(p[1]), float(p[2]))
         for mode in args.modes:
             jobs.append(Job(mode, t, kind, params, label, end_m=catch_top if mode == "catch"
@@ -429,11 +441,15 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--scenario-set", action="append", default=[], metavar="KEY=VALUE")
     ap.add_argument("--kind", default="", help="trap kind (default: the planned one)")
     ap.add_argument("--params", default="{}", help="drive params JSON with --kind")
-    ap.add_argument("--radii", type=float, nargs="+", default=[0, 4, 8, 12, 16, 20],
+    ap.add_argument("--radii", type=float, nargs="*", default=[0, 4, 8, 12, 16, 20],
                     help="mm from the array axis")
     ap.add_argument("--azimuths", type=float, nargs="+", default=[0, 90, 45, 180, 225],
                     help="degrees from +x")
     ap.add_argument("--depths", type=float, nargs="+", default=[30.0, 37.5, 45.0], help="mm")
+    ap.add_argument("--corners", action="store_true",
+                    help="also the four corners of the workspace's x-y footprint")
+    ap.add_argument("--points", action="append", default=[], metavar="X,Y",
+                    help="also this x-y position (mm; repeatable)")
     ap.add_argument("--modes", nargs="+", default=["hold", "catch"], choices=["hold", "catch"])
     ap.add_argument("--catch-from-mm", type=float, default=None,
                     help="release height of a catch (default: the workspace's top)")
