@@ -46,5 +46,5 @@ def test_over_the_array_edge_no_stable_equilibrium(bench: Bench) -> None:
     s = bench.statics(phases, centre, target)
     assert not s["static_stable"]
     assert s["lift_max_over_w"] > 1.0  # it lifts; what is missing is the lateral wall
-    row = {**s, "rest_lateral_m": 0.0}
+    row = {**s, "rest_lateral_m": 0.0, "rest_offset_m": [0.0, 0.0, 0.0]}
     assert "equilibrium none" in reason(row, bottom=True, up=False)

@@ -226,6 +226,8 @@ def reason(row: dict[str, Any], bottom: bool, up: bool) -> str:
         what = "fell to the array"
     elif up:
         what = "pushed up out of the workspace"
+    elif row["rest_offset_m"][2] < -SIDEWAYS_M:
+        what = "fell through the trap (still sinking)"
     elif row["rest_lateral_m"] > SIDEWAYS_M:
         what = "escaped sideways"
     else:
