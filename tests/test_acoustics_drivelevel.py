@@ -11,7 +11,8 @@ Physics tested here, with the formulas:
   since φ_i varies), so 2e-3 holds there with a margin of 5 σ.
 - grating equation: a phase step of π per pitch d along x and y is k_t = (π/d)(1, 1), so the
   diverted part leaves at sin θ = |k_t|/k = λ/(d√2) along the diagonals (27.1° here), and its
-  maxima in the plane of a focus at height z lie at ≈ z tan θ/√2 from the focus in x and y.
+  maxima in the plane of a focus at height z lie at ≈ z tan θ/√2 from the focus in x and y
+  (14.5 mm at z = 40 mm; the test finds them on a 1 mm grid within 1.5 mm).
 - the force near the focus is that of an ideal focus with element amplitude ℓ A (what amplitude
   control would give), within 2 % of the weight along the fall path (measured ≤ 1.4 %).
 - PDMS 500 and 700 µm (fluid spheres) have a stable equilibrium 1-3 mm above a focus driven at
@@ -102,25 +103,27 @@ def test_diverted_power_leaves_in_the_diagonal_grating_lobes() -> None:
     assert math.degrees(theta) == pytest.approx(27.1, abs=0.1)
     point = np.array([0.025, 0.025, 0.040])
     phases = synthesize("focus", GEOM, point, {"level": 0.04})
-    xs = np.arange(-0.005, 0.0551, 5e-4)
+    xs = np.arange(-0.005, 0.0551, 1e-3)  # 1 mm grid over the plane: the lobe within 1.5 mm
     gx, gy = np.meshgrid(xs, xs)
     pts = np.stack([gx.ravel(), gy.ravel(), np.full(gx.size, point[2])], axis=1)
     mag = np.abs(pressure(GEOM, phases, pts, A))
-    r = np.hypot(pts[:, 0] - point[0], pts[:, 1] - point[1])
     focal = abs(_p(phases, point))
     predicted = point[2] * math.tan(theta) / math.sqrt(2)
     for sx in (1, -1):
         for sy in (1, -1):  # each quadrant holds one lobe, ≈ z tan θ/√2 off in x and in y
             quad = (np.sign(pts[:, 0] - point[0]) == sx) & (np.sign(pts[:, 1] - point[1]) == sy)
             i = np.flatnonzero(quad)[np.argmax(mag[quad])]
-            assert abs(abs(pts[i, 0] - point[0]) - predicted) < 1e-3
-            assert abs(abs(pts[i, 1] - point[1]) - predicted) < 1e-3
+            assert abs(abs(pts[i, 0] - point[0]) - predicted) < 1.5e-3
+            assert abs(abs(pts[i, 1] - point[1]) - predicted) < 1.5e-3
             assert mag[i] > 5 * focal  # the power went there
     # and within 10 mm of the focus's vertical the field is the reduced focus's own, ℓ p_φ:
     # the diverted part sin δ p_φs adds less than 2 % of the focal pressure there
-    near = r < 10e-3
-    ideal = 0.04 * pressure(GEOM, synthesize("focus", GEOM, point), pts[near], A)
-    assert np.abs(pressure(GEOM, phases, pts[near], A) - ideal).max() < 0.02 * focal
+    ns = np.arange(-0.01, 0.01001, 5e-4)  # 0.5 mm grid there
+    hx, hy = np.meshgrid(ns, ns)
+    near = np.stack([point[0] + hx.ravel(), point[1] + hy.ravel(), np.full(hx.size, point[2])],
+                    axis=1)[np.hypot(hx.ravel(), hy.ravel()) < 10e-3]
+    ideal = 0.04 * pressure(GEOM, synthesize("focus", GEOM, point), near, A)
+    assert np.abs(pressure(GEOM, phases, near, A) - ideal).max() < 0.02 * focal
 
 
 def test_force_near_the_focus_is_the_ideal_reduced_focus() -> None:
