@@ -22,6 +22,7 @@ table is printed, and written as JSON with the load average before and after.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import itertools
 import json
 import os
@@ -37,6 +38,7 @@ import numpy as np
 
 from common import messages as m
 from common.keys import Topic
+from tools.ctl import Console, RefusedError, UnreachableError
 from tools.rigctl import REPO, LoopbackRig, Proc, wait_port
 from tools.trials import System, material_of
 
@@ -112,15 +114,22 @@ class FailoverSystem(System):
             hook(sample)
 
     def command(self, action: str, material: str = "", strategy: str = "",
-                position_m: np.ndarray | None = None) -> None:
-        """The trial runner's command, once the controller's subscriber matches again."""
-        self.wait_command_route()
-        super().command(action, material, strategy, position_m)
-
-    def wait_command_route(self, timeout_s: float = 10.0) -> bool:
-        """Until the controller's command subscriber matches our publisher again (after a
-        router or controller restart a command put too early is lost)."""
-        return wait_until(lambda: bool(self.command_pub.matching_status), timeout_s)
+                position_m: np.ndarray | None = None) -> str:
+        """Send an operator command as the console does (a query the controller answers with
+        its state or its refusal), again while no controller answers (after a router or
+        controller restart a plain put can be lost). Returns the refusal ("" if accepted)."""
+        console = Console(self.rig.session, self.rig.keys, timeout_s=3.0)
+        cmd = m.ControllerCommand(action=action, material=material, strategy=strategy,
+                                  position_m=position_m)
+        for _ in range(4):
+            try:
+                console.command(cmd)
+                return ""
+            except RefusedError as exc:
+                return str(exc)
+            except UnreachableError:
+                continue
+        raise RuntimeError(f"no controller answered the {action!r} command (4 tries)")
 
     def _on_state(self, st: m.ControllerState) -> None:
         with self.lock:
@@ -326,12 +335,20 @@ def transfer_case(system: FailoverSystem, watch_s: float, resume_s: float,
     t_kill = time.time_ns()
     try:
         target = ref + np.array([0.0, 0.0, 3e-4])
-        for _ in range(3):  # a put is not acknowledged: send again if nothing came of it
-            system.command("move", position_m=target)
-            if fired.wait(4.0):
+        why = ""
+        for _ in range(3):  # accepted, or refused with a reason that may be transient
+            refused = system.command("move", position_m=target)
+            if not refused and fired.wait(4.0):
                 break
+            why = refused
+            if not refused:
+                with contextlib.suppress(Exception):
+                    d = system.rig.status("controller").details
+                    why = f"accepted, then no hologram: move {d.get('move')!r}, " \
+                          f"last move {d.get('last_move')!r}"
+            time.sleep(0.5)
         else:
-            raise RuntimeError("no hologram published after the move command (sent 3 times)")
+            raise RuntimeError(f"no hologram published after the move command (3 tries: {why})")
     finally:
         system.on_hologram = None
     gw.popen.wait(10)
