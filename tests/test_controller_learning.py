@@ -5,11 +5,15 @@ particle rests at centre + b for a b the controller is not told)."""
 from __future__ import annotations
 
 import itertools
+from dataclasses import replace
 
 import numpy as np
 import pytest
 
 from common import messages as m
+from common.acoustics.plan import rest_height_prior_m
+from services.controller.config import ControllerConfig
+from services.controller.learning import zone_offset
 from services.controller.machine import HOLDING, TrappingMachine
 from tests.test_controller_machine import RIG, acquire, apply, arm, machine, now, pstate
 
@@ -166,3 +170,106 @@ def test_a_slow_plant_does_not_make_it_overshoot_or_oscillate(tau_s):
     assert np.all(np.diff(offsets) >= -1e-12), "the offset reversed: oscillation"
     # ... and gets there (within the dead band and the plant's remaining creep)
     assert offsets[-1] == pytest.approx(b[2], abs=2 * band)
+
+
+# -- a beam trap under the partial-wave model: the particle rests mm above the centre ---------
+
+PW_RIG = replace(RIG, array=replace(RIG.array, force_model="partial-wave"))
+
+
+def pw_machine(**cfg) -> TrappingMachine:
+    mc = TrappingMachine(PW_RIG, ControllerConfig(**cfg), first_trap_id=100)
+    for dep in ("locator", "hologram", "gateway"):
+        mc.dependency(dep, True, now(0))
+    return mc
+
+
+def test_zone_offset_is_the_distance_to_the_rest_window():
+    """The zone is a capsule: the ball of the zone radius about the vertical segment from
+    ``below`` under to ``above`` over the expected rest point."""
+    e = np.array([0.02, 0.02, 0.04])
+    np.testing.assert_allclose(zone_offset(e + [1e-4, 0, 3e-3], e, 1e-3, 4.5e-3), [1e-4, 0, 0])
+    np.testing.assert_allclose(zone_offset(e + [0, 0, 5e-3], e, 1e-3, 4.5e-3), [0, 0, 5e-4])
+    np.testing.assert_allclose(zone_offset(e + [0, 2e-4, -1.5e-3], e, 1e-3, 4.5e-3),
+                               [0, 2e-4, -5e-4])
+    np.testing.assert_allclose(zone_offset(e + [3e-4, 0, 2e-3], e, 0.0, 0.0), [3e-4, 0, 2e-3])
+
+
+@pytest.mark.parametrize("height_m", [0.9e-3, 1.8e-3, 3.2e-3, 4.2e-3])
+def test_a_particle_resting_mm_above_the_vortex_is_held_and_brought_to_the_target(height_m):
+    """Under the partial-wave model the planned vortex rests PS 1.8-3.2 mm above its focus
+    (docs/acoustics.md §9.9) and a dense bead 0.9 mm: the catch places the focus the prior
+    2.5 mm below the point the particle should rest on, the zone admits the rest window on the
+    trap's vertical, and the beam trap's step limit brings the particle onto the target in a
+    few updates (15 FPS, each trap applied 0.1 s after it is sent, a plant with τ = 0.2 s:
+    3πμd/K for PS 400 µm at K ≈ 20 µN/m), the error never growing."""
+    b = np.array([0.0, 0.0, height_m])
+    mc = pw_machine(confirm_s=0.2, rest_learning=True, rest_compensation=False)
+    arm(mc)
+    (cmd,) = acquire(mc)
+    assert cmd.kind == "vortex" and "rest_material" not in cmd.params
+    apply(mc, cmd, now(3))
+    tid = 4
+    while mc.state != HOLDING and tid < 40:
+        mc.particle(pstate(tid, cmd.position_m + b, (0, 0, 0)), now(tid))
+        tid += 1
+    assert mc.state == HOLDING
+    target = mc.target_m.copy()
+    prior = rest_height_prior_m("positive", "partial-wave")
+    np.testing.assert_allclose(target, cmd.position_m + [0.0, 0.0, prior])
+    offsets = np.array(run_lagging(mc, b, tid, 15 * 3, tau_s=0.2))[:, 2]  # 3 s of holding
+    assert mc.state == HOLDING
+    gap = np.abs(offsets - height_m)
+    assert np.all(np.diff(gap) <= 1e-12), "the error never grows: no overshoot"
+    assert gap[-1] <= 1e-4, f"{gap[-1] * 1e6:.0f} µm from the target after 3 s of holding"
+    np.testing.assert_allclose(mc.target_m, target)
+
+
+def test_without_learning_a_particle_resting_that_high_is_never_confirmed():
+    b = np.array([0.0, 0.0, 3.0e-3])
+    mc = pw_machine(confirm_s=0.2, rest_compensation=False)
+    arm(mc)
+    (cmd,) = acquire(mc)
+    apply(mc, cmd, now(3))
+    for tid in range(4, 30):
+        mc.particle(pstate(tid, cmd.position_m + b, (0, 0, 0)), now(tid))
+    assert mc.state != HOLDING
+
+
+def test_a_particle_that_falls_out_of_the_window_is_lost():
+    """The window is on the trap's vertical, not a wider ball: 1.5 mm to the side, or below
+    the window, the particle is out of the zone."""
+    b = np.array([0.0, 0.0, 2.5e-3])
+    for leaves in (np.array([2.0e-3, 0.0, 2.5e-3]), np.array([0.0, 0.0, -3.0e-3])):
+        mc = pw_machine(confirm_s=0.2, rest_learning=True, rest_compensation=False)
+        arm(mc)
+        (cmd,) = acquire(mc)
+        apply(mc, cmd, now(3))
+        tid = 4
+        while mc.state != HOLDING and tid < 40:
+            mc.particle(pstate(tid, cmd.position_m + b, (0, 0, 0)), now(tid))
+            tid += 1
+        assert mc.state == HOLDING
+        mc.particle(pstate(tid, cmd.position_m + leaves, (0, 0, 0)), now(tid))
+        assert mc.state != HOLDING and "left the trapping zone" in mc.reason
+
+
+def test_a_restarted_controller_resumes_with_the_learned_offset():
+    """The gateway reports the committed centre and the last ControllerState (its target):
+    the offset it was placed under is target − centre, so the particle resting on the target
+    is confirmed in it again (and learning goes on from there)."""
+    b = np.array([0.0, 0.0, 2.5e-3])
+    mc, target, tid = held(b)
+    run(mc, b, tid, 45)
+    centre = mc.current.position_m.copy()
+    np.testing.assert_allclose(centre + mc.rest_offset, target, atol=1e-12)
+    again = machine(confirm_s=0.2, rest_learning=True, rest_compensation=False)
+    committed = {"trap_id": mc.current.trap_id, "kind": mc.current.kind,
+                 "position_m": centre.tolist(), "enabled": True}
+    last = {"state": HOLDING, "material": "positive", "strategy": "paper",
+            "target_m": target.tolist(), "attempts": 1}
+    again.resume(committed, last, now(tid))
+    np.testing.assert_allclose(again.rest_offset, mc.rest_offset)
+    for k in range(tid, tid + 10):
+        again.particle(pstate(k, centre + b, (0, 0, 0)), now(k))
+    assert again.state == HOLDING

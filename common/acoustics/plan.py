@@ -55,6 +55,27 @@ TRAP_PARAMS_OF_MODEL: dict[str, dict[str, dict[str, float]]] = {
                      "negative": {"pressure_pa": NEGATIVE_FOCUS_PRESSURE_PA}},
 }
 
+# contrast → the height (m) above the planned trap's centre at which a particle of that
+# contrast is expected to rest before anything about it is known: the starting point of the
+# controller's rest learning (``rest_learning``; learning replaces it within a few updates, so
+# it is a prior, not a table to fight). Partial-wave: the middle of the Table-I particles'
+# rest heights over the focus depths 30-46 mm (PS 400/520 µm in the 0.135 vortex 1.75-3.23
+# mm, PDMS 500/700 µm in the 53-kPa focus 1.0-2.7 mm; docs/acoustics.md §9.9), so that a
+# particle caught near the workspace's top rests inside it and in both cameras' view rather
+# than 2-3 mm above it. Gor'kov: its traps rest them within 0.3 mm of the centre, inside
+# the zone: no prior.
+REST_HEIGHT_PRIOR_OF_MODEL: dict[str, dict[str, float]] = {
+    "gorkov": {"positive": 0.0, "negative": 0.0},
+    "partial-wave": {"positive": 2.5e-3, "negative": 1.85e-3},
+}
+
+
+def rest_height_prior_m(contrast: str, force_model: str) -> float:
+    """Where a particle of ``contrast`` is expected to rest above the planned trap's centre
+    before it is measured (m; :data:`REST_HEIGHT_PRIOR_OF_MODEL`)."""
+    planned_trap(contrast, force_model)  # the same checks, the same errors
+    return REST_HEIGHT_PRIOR_OF_MODEL[force_model][contrast]
+
 
 def planned_trap(contrast: str, force_model: str) -> tuple[str, dict[str, float]]:
     """(kind, drive params) of the trap for ``contrast`` under ``force_model``; ValueError

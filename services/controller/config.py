@@ -5,7 +5,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import Any, ClassVar
 
-from common.acoustics.plan import TRAPS_OF_MODEL, planned_trap
+from common.acoustics.plan import TRAPS_OF_MODEL, planned_trap, rest_height_prior_m
 
 STRATEGIES = ("paper", "intercept")
 # Operator's material choice → trap kind and drive, per the rig's force model
@@ -67,6 +67,9 @@ class ControllerConfig:
         "learn_deadband_m": (0.0, 0.005),
         "learn_max_step_m": (1e-6, 0.005),
         "learn_max_offset_m": (0.0, 0.01),
+        "learn_max_step_beam_m": (1e-6, 0.01),
+        "learn_window_above_m": (0.0, 0.01),
+        "learn_window_below_m": (0.0, 0.01),
         "learn_follow_tolerance": (0.0, 1.0),
         "learn_follow_timeout_s": (0.0, 60.0),
         "move_lost_after_s": (0.01, 600.0),
@@ -182,8 +185,23 @@ class ControllerConfig:
     learn_settle_s: float = 0.3
     learn_samples: int = 4
     learn_deadband_m: float = 2.0e-5
+    # Each change at most learn_max_step_m for the octahedron (a cage ~2.4 mm across whose
+    # linear range is a few tenths of a mm) and learn_max_step_beam_m for the traps that hold a
+    # particle on a beam's axis (vortex, focus: the particle rests 1-3.5 mm above the focus,
+    # docs/acoustics.md §9.9, and a step of the centre along the axis leaves it where a catch
+    # from above would: the beam's capture range, not a cage's).
     learn_max_step_m: float = 3.0e-4
-    learn_max_offset_m: float = 2.0e-3
+    learn_max_step_beam_m: float = 3.0e-3
+    learn_max_offset_m: float = 5.0e-3
+    # Where an unknown particle may rest before anything is learned. A catch starts from the
+    # planned trap's rest-height prior (common.acoustics.plan.REST_HEIGHT_PRIOR_OF_MODEL: the
+    # partial-wave vortex rests PS 1.8-3.2 mm above its focus, the 53-kPa focus PDMS 1.0-2.7
+    # mm; Gor'kov: 0), and the zone is the ball of the zone radius about the trap's vertical
+    # from learn_window_below_m below to learn_window_above_m above the point the particle
+    # should rest on (a capsule): in the twin the vortex rests a ρ 1150, 700 µm bead 0.9 mm
+    # above its focus, 1.6 mm below the prior, and lighter particles rest higher.
+    learn_window_above_m: float = 2.0e-3
+    learn_window_below_m: float = 1.0e-3
     # After a correction the next one waits until the particle has followed it (its rest point
     # moved ≥ (1 − tolerance) of the centre's step) or the timeout (learning.py: a particle
     # still creeping toward its new rest point would be corrected twice and overshoot).
@@ -219,6 +237,27 @@ class ControllerConfig:
     def zone_radius_m(self, kind: str) -> float:
         """The trapping zone radius of a trap kind (m)."""
         return self.zone_radius_focus_m if kind == "focus" else self.zone_radius_octahedron_m
+
+    def rest_window_m(self) -> tuple[float, float]:
+        """How far below and above the point it should rest on (m) a particle may rest on the
+        trap's vertical and count as in the zone: the learning window, (0, 0) without
+        ``rest_learning`` (the zone is then a ball)."""
+        if not self.rest_learning:
+            return 0.0, 0.0
+        return self.learn_window_below_m, self.learn_window_above_m
+
+    def rest_prior_m(self, material: str, force_model: str) -> float:
+        """The height above the trap centre (m) a catch's rest learning starts from: the
+        planned trap's prior for the operator's contrast, 0 without ``rest_learning`` (or
+        with rest compensation: the hologram's tables place the particle then)."""
+        if not self.rest_learning or self.rest_compensation:
+            return 0.0
+        return rest_height_prior_m(material, force_model)
+
+    def learn_max_step_for(self, kind: str) -> float:
+        """The largest change of the learned offset per update for a trap kind (m)."""
+        return self.learn_max_step_beam_m if kind in ("vortex", "focus") else (
+            self.learn_max_step_m)
 
     def rest_material(self, material: str) -> str | None:
         """The rest_material trap parameter for an operator contrast, or None when off."""

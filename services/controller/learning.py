@@ -93,3 +93,19 @@ class Follow:
         base = self.expected_m if how == "arrived" else np.asarray(rest_m, dtype=float)
         return Follow(base + centre_step_m, np.asarray(centre_step_m, dtype=float), now_ns,
                       trap_id)
+
+
+def zone_offset(position_m: np.ndarray, expected_m: np.ndarray, below_m: float,
+                above_m: float) -> np.ndarray:
+    """The particle's offset (m) from the nearest point of the vertical segment from
+    ``below_m`` below to ``above_m`` above ``expected_m`` (where it should rest): the zone is
+    the ball of the zone radius about that segment (a capsule). With (0, 0) it is the plain
+    offset from ``expected_m``.
+
+    Why a segment: an unknown particle rests on the trap's vertical at a height it is not told
+    (gravity against the trap's axial force: 1-3.5 mm above a beam trap's focus), so until
+    the offset is learned the zone must admit any height in the window, and not more
+    laterally than the trap's own well."""
+    off = np.asarray(position_m, dtype=float) - np.asarray(expected_m, dtype=float)
+    off[2] -= min(max(float(off[2]), -below_m), above_m)
+    return off

@@ -62,7 +62,7 @@ from common import messages as m
 from common.rig import RigConfig
 from services.controller.carry import Carrier, CarryConfig, Path, SpeedLimit, speed_limit_m_s
 from services.controller.config import STRATEGIES, TRAP_OF_MATERIAL, ControllerConfig
-from services.controller.learning import Follow, learn_step
+from services.controller.learning import Follow, learn_step, zone_offset
 from services.controller.strategy import (
     Latency,
     Strategy,
@@ -98,11 +98,18 @@ class Output:
 
 @dataclass(frozen=True)
 class PlacedTrap:
-    """A trap the controller commanded: id, kind, position (m, {C_T})."""
+    """A trap the controller commanded: id, kind, position (m, {C_T}), and the learned rest
+    offset it was placed under (m; the particle should rest at position + offset)."""
 
     trap_id: int
     kind: str
     position_m: np.ndarray
+    rest_offset_m: np.ndarray = field(default_factory=lambda: np.zeros(3))
+
+    @property
+    def rest_point_m(self) -> np.ndarray:
+        """Where the particle should rest in this trap (m): the zone's centre."""
+        return self.position_m + self.rest_offset_m
 
 
 def _mm(x: np.ndarray | float) -> str:
@@ -315,7 +322,8 @@ class TrappingMachine:
 
     def _command(self, kind: str, position_m: np.ndarray, trace: m.Trace | None,
                  out: Output) -> PlacedTrap:
-        trap = PlacedTrap(self.next_trap_id, kind, np.asarray(position_m, dtype=float))
+        trap = PlacedTrap(self.next_trap_id, kind, np.asarray(position_m, dtype=float),
+                          self.rest_offset.copy())
         self.next_trap_id += 1
         rest = self.cfg.rest_material(self.material) if kind != "off" and self.material else None
         # the planned trap's drive (a focus's pressure_pa for negative contrast under the
@@ -356,7 +364,10 @@ class TrappingMachine:
         self.current = None
         self.placing_since_ns = now_ns
         self.zone_since_ns = None
-        self.rest_offset = np.zeros(3)  # a new catch: the particle falls into the centre
+        # a new catch: the particle is expected at the planned trap's rest height above the
+        # centre (0 without learning), which learning then corrects
+        self.rest_offset = np.array([0.0, 0.0, self.cfg.rest_prior_m(
+            self.material, self.rig.array.force_model)]) if self.material else np.zeros(3)
         self.learn_buf = []
         self.learn_follow = None
         self._go(PLACING, f"{self.streak} consecutive stereo detections: placing "
@@ -648,7 +659,7 @@ class TrappingMachine:
         e = rest - self.target_m
         if float(np.linalg.norm(e)) <= cfg.learn_deadband_m:
             return
-        new = learn_step(self.rest_offset, e, cfg.learn_gain, cfg.learn_max_step_m,
+        new = learn_step(self.rest_offset, e, cfg.learn_gain, cfg.learn_max_step_for(trap.kind),
                          cfg.learn_max_offset_m)
         self.learn_clamps += int(new.clamped)
         self.rest_offset = new.offset_m
@@ -712,7 +723,8 @@ class TrappingMachine:
             return
         radius = self.cfg.zone_radius_m(trap.kind)
         leave = radius * self.cfg.leave_factor
-        off = np.asarray(st.position_m, float) - trap.position_m
+        off = zone_offset(np.asarray(st.position_m, float), trap.rest_point_m,
+                          *self.cfg.rest_window_m())
         if not stereo:  # one view: only the axes that camera measures (the rest is a model)
             off = off[np.asarray(st.known_axes, bool)] if len(st.known_axes) == 3 else off
         dist = float(np.linalg.norm(off))
@@ -849,7 +861,13 @@ class TrappingMachine:
         if on:
             kind = str(c["kind"])
             pos = np.asarray(c["position_m"], dtype=float)
-            trap = PlacedTrap(int(c["trap_id"]), kind, pos)
+            tgt = last.get("target_m")
+            target = pos.copy() if tgt is None or was not in TRAPPING else np.asarray(
+                tgt, dtype=float)
+            # the offset the trap was placed under (target = centre + offset); without
+            # learning the commanded point is the target
+            offset = target - pos if self.cfg.rest_learning else np.zeros(3)
+            trap = PlacedTrap(int(c["trap_id"]), kind, pos, offset)
             self.commanded[trap.trap_id] = trap
             self.current = self.applied = trap
             self.placement_first_id = trap.trap_id
@@ -863,9 +881,8 @@ class TrappingMachine:
             self._arm_as(material, str(last.get("strategy", "")))
             if was in TRAPPING:  # held, or placed for a particle that may be in it by now
                 self.attempts = max(1, int(last.get("attempts", 1) or 1))
-                tgt = last.get("target_m")
-                self.target_m = pos.copy() if tgt is None else np.asarray(tgt, dtype=float)
-                self.rest_offset = pos - self.target_m if self.cfg.rest_learning else np.zeros(3)
+                self.target_m = target.copy()
+                self.rest_offset = offset.copy()
                 self.placing_since_ns = now_ns
                 self.resume_deadline_ns = now_ns + round(self.cfg.resume_timeout_s * 1e9)
                 self.learn_ready_ns = now_ns + round(self.cfg.learn_settle_s * 1e9)
