@@ -113,7 +113,10 @@ def test_nothing_is_learned_while_the_particle_moves_or_when_switched_off():
 def test_at_the_workspace_edge_the_target_moves_instead_of_winding_up():
     b = np.array([0.0, 0.0, -3e-4])  # rests below the centre; caught at the workspace's top
     top = RIG.workspace.max_m[2]
-    mc = machine(confirm_s=0.2, rest_learning=True, rest_compensation=False)
+    # no rest window: the catch point itself is the target (with one it is lowered first,
+    # below), so the centre meets the workspace's edge
+    mc = machine(confirm_s=0.2, rest_learning=True, rest_compensation=False,
+                 learn_window_above_m=0.0, learn_window_below_m=0.0)
     arm(mc)
     (cmd,) = acquire(mc, pos=np.array([0.025, 0.025, top - 1e-4]), vel=(0, 0, 0))
     apply(mc, cmd, now(3))
@@ -273,3 +276,16 @@ def test_a_restarted_controller_resumes_with_the_learned_offset():
     for k in range(tid, tid + 10):
         again.particle(pstate(k, centre + b, (0, 0, 0)), now(k))
     assert again.state == HOLDING
+
+
+def test_a_catch_near_the_top_rests_the_particle_where_both_cameras_see_it():
+    """Learning: the point the particle should rest on is kept learn_window_above_m below the
+    workspace's top (the cameras' common view with margin), so that a particle resting
+    anywhere in the window is still seen by both cameras and can be confirmed."""
+    top = PW_RIG.workspace.max_m[2]
+    mc = pw_machine(confirm_s=0.2, rest_learning=True, rest_compensation=False)
+    arm(mc)
+    (cmd,) = acquire(mc, pos=np.array([0.025, 0.025, top - 2e-4]), vel=(0, 0, 0))
+    assert mc.target_m[2] == pytest.approx(top - mc.cfg.learn_window_above_m)
+    prior = rest_height_prior_m("positive", "partial-wave")
+    assert cmd.position_m[2] == pytest.approx(mc.target_m[2] - prior)

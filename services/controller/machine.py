@@ -311,6 +311,14 @@ class TrappingMachine:
         rests under the clamped centre (centre + offset), so the integrator does not wind up
         against the workspace's edge."""
         rest = np.asarray(rest_m, dtype=float).copy()
+        below, above = self.cfg.rest_window_m()
+        if above or below:
+            # learning: wherever in the window the particle rests, it stays inside the
+            # workspace (the cameras' common view): a particle resting above camera H's
+            # view is seen by one camera only and can never be confirmed
+            lo, hi = self.rig.workspace.min_m[2] + below, self.rig.workspace.max_m[2] - above
+            if lo <= hi and not lo <= rest[2] <= hi:
+                rest[2] = min(max(rest[2], lo), hi)
         centre, clamped = clamp_to_workspace(self.rig, rest - self.rest_offset)
         if clamped:
             self.clamps += 1
