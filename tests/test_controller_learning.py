@@ -289,3 +289,16 @@ def test_a_catch_near_the_top_rests_the_particle_where_both_cameras_see_it():
     assert mc.target_m[2] == pytest.approx(top - mc.cfg.learn_window_above_m)
     prior = rest_height_prior_m("positive", "partial-wave")
     assert cmd.position_m[2] == pytest.approx(mc.target_m[2] - prior)
+
+
+def test_a_small_last_step_counts_as_followed_within_what_the_rest_point_resolves():
+    """A 70 µm step the particle has followed to within 15 µm: below the 20 µm floor (the
+    dead band, what a mean of locator states resolves) it has arrived; at 10 % of the step
+    alone (7 µm) it would wait for the timeout."""
+    from services.controller.learning import Follow
+    step = np.array([0.0, 0.0, -7e-5])
+    f = Follow(np.array([0.02, 0.02, 0.04]), step, now(0))
+    rest = f.expected_m - step / np.linalg.norm(step) * 1.5e-5  # 15 µm short along the step
+    assert f.followed(rest, now(3), 0.1, 5.0) == ""
+    assert f.followed(rest, now(3), 0.1, 5.0, floor_m=2e-5) == "arrived"
+    assert f.followed(rest, now(3) + 5 * 10**9, 0.1, 5.0) == "timeout"

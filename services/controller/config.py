@@ -179,9 +179,13 @@ class ControllerConfig:
     # sampled integrator on a settled plant: e shrinks by (1 − gain) per update, monotonic for
     # gain ≤ 1 (no oscillation); no integration while the trap moves, the particle moves or
     # the trap is not applied, and the offset is clamped (and re-based when the centre is
-    # clamped into the workspace), so it cannot wind up.
+    # clamped into the workspace), so it cannot wind up. Gain 0.85: a rest point that moves
+    # with the centre by (1 − β) of each step gives e ← (1 − 0.85 (1 − β)) e, monotonic for
+    # β ≥ −0.18; the prior's error under the partial-wave traps (PDMS 500 µm caught at z ≈ 45
+    # mm rests 1.2 mm above it) is then under 0.1 mm after two updates (≈ 1.3 s) instead of
+    # three or four at 0.7.
     rest_learning: bool = False
-    learn_gain: float = 0.7
+    learn_gain: float = 0.85
     learn_settle_s: float = 0.3
     learn_samples: int = 4
     learn_deadband_m: float = 2.0e-5

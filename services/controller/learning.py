@@ -75,11 +75,15 @@ class Follow:
                             self.centre_step_m)) / size
 
     def followed(self, rest_m: np.ndarray, now_ns: int, tolerance: float,
-                 timeout_s: float) -> str:
+                 timeout_s: float, floor_m: float = 0.0) -> str:
         """"arrived" when the particle, resting at ``rest_m``, is within ``tolerance`` × the
-        step of where it should rest; "timeout" when it has not after ``timeout_s``; "" else."""
+        step (but never less than ``floor_m``: what the mean rest point resolves) of where it
+        should rest; "timeout" when it has not after ``timeout_s``; "" else. Without the floor
+        a last small step (70 µm: 7 µm at tolerance 0.1, below the locator's noise) would wait
+        for the timeout; the creep left below the floor can add at most gain × floor to the
+        next correction."""
         size = float(np.linalg.norm(self.centre_step_m))
-        if self.remaining_m(rest_m) <= tolerance * size:
+        if self.remaining_m(rest_m) <= max(tolerance * size, floor_m):
             return "arrived"
         if (now_ns - self.since_ns) * 1e-9 >= timeout_s:
             return "timeout"

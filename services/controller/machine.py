@@ -661,7 +661,8 @@ class TrappingMachine:
         if follow is not None and follow.trap_id != trap.trap_id:
             follow = None  # another trap since (a carry, a resume): no correction to follow
         how = "timeout" if follow is None else follow.followed(
-            rest, now_ns, cfg.learn_follow_tolerance, cfg.learn_follow_timeout_s)
+            rest, now_ns, cfg.learn_follow_tolerance, cfg.learn_follow_timeout_s,
+            cfg.learn_deadband_m)
         if not how:
             return
         e = rest - self.target_m
