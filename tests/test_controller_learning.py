@@ -191,11 +191,13 @@ def test_zone_offset_is_the_distance_to_the_rest_window():
     """The zone is a capsule: the ball of the zone radius about the vertical segment from
     ``below`` under to ``above`` over the expected rest point."""
     e = np.array([0.02, 0.02, 0.04])
-    np.testing.assert_allclose(zone_offset(e + [1e-4, 0, 3e-3], e, 1e-3, 4.5e-3), [1e-4, 0, 0])
-    np.testing.assert_allclose(zone_offset(e + [0, 0, 5e-3], e, 1e-3, 4.5e-3), [0, 0, 5e-4])
-    np.testing.assert_allclose(zone_offset(e + [0, 2e-4, -1.5e-3], e, 1e-3, 4.5e-3),
-                               [0, 2e-4, -5e-4])
-    np.testing.assert_allclose(zone_offset(e + [3e-4, 0, 2e-3], e, 0.0, 0.0), [3e-4, 0, 2e-3])
+    cases = [((1e-4, 0, 3e-3), 1e-3, 4.5e-3, (1e-4, 0, 0)),        # in the segment's reach
+             ((0, 0, 5e-3), 1e-3, 4.5e-3, (0, 0, 5e-4)),           # above its top
+             ((0, 2e-4, -1.5e-3), 1e-3, 4.5e-3, (0, 2e-4, -5e-4)),  # below its bottom
+             ((3e-4, 0, 2e-3), 0.0, 0.0, (3e-4, 0, 2e-3))]         # no window: a ball
+    for d, below, above, want in cases:
+        np.testing.assert_allclose(zone_offset(e + np.array(d), e, below, above), want,
+                                   atol=1e-15)
 
 
 @pytest.mark.parametrize("height_m", [0.9e-3, 1.8e-3, 3.2e-3, 4.2e-3])
@@ -219,7 +221,7 @@ def test_a_particle_resting_mm_above_the_vortex_is_held_and_brought_to_the_targe
     assert mc.state == HOLDING
     target = mc.target_m.copy()
     prior = rest_height_prior_m("positive", "partial-wave")
-    np.testing.assert_allclose(target, cmd.position_m + [0.0, 0.0, prior])
+    np.testing.assert_allclose(target, cmd.position_m + np.array([0.0, 0.0, prior]))
     offsets = np.array(run_lagging(mc, b, tid, 15 * 3, tau_s=0.2))[:, 2]  # 3 s of holding
     assert mc.state == HOLDING
     gap = np.abs(offsets - height_m)
@@ -309,3 +311,35 @@ def test_a_small_last_step_counts_as_followed_within_what_the_rest_point_resolve
     assert f.followed(rest, now(3), 0.1, 5.0) == ""
     assert f.followed(rest, now(3), 0.1, 5.0, floor_m=2e-5) == "arrived"
     assert f.followed(rest, now(3) + 5 * 10**9, 0.1, 5.0) == "timeout"
+
+
+def test_a_rest_point_that_moves_more_than_the_centre_is_still_learned_in_time():
+    """Under a beam trap the particle's height above the focus grows with the focus's depth:
+    lowering the centre by Δ lowers the rest point by 1.1 Δ (PDMS 500 µm at z ≈ 45 mm; PS in
+    the vortex 1.08 Δ). Each step then arrives beyond where it was expected, and the next one
+    may point back: it must be measured from where the particle rests, not wait for the
+    follow timeout (5 s). (A rest point moving less than 0.9 Δ does wait for it: the check
+    cannot tell it from one still creeping; the slow-plant test is why.)"""
+    gain_on_centre = 1.1
+    prior = rest_height_prior_m("negative", "partial-wave")
+    b0 = np.array([0.0, 0.0, prior + 1.2e-3])  # rests 1.2 mm above the prior's point
+    mc = pw_machine(confirm_s=0.2, rest_learning=True, rest_compensation=False)
+    arm(mc, "negative")
+    (cmd,) = acquire(mc)
+    c0 = cmd.position_m.copy()
+    apply(mc, cmd, now(3))
+    tid = 4
+    while mc.state != HOLDING and tid < 40:
+        mc.particle(pstate(tid, c0 + b0, (0, 0, 0)), now(tid))
+        tid += 1
+    assert mc.state == HOLDING
+    held_tid, centre, pending = tid, c0.copy(), []
+    for _ in range(15 * 3):  # 3 s of holding at 15 FPS, each trap applied 0.1 s after
+        t = now(tid)
+        centre = apply_due(mc, pending, t, centre)
+        rest = c0 + b0 + gain_on_centre * (centre - c0)  # d rest / d centre
+        out = mc.particle(pstate(tid, rest, (0, 0, 0)), t)
+        pending += [(t + 100_000_000, c) for c in out.traps]
+        tid += 1
+    err = float(np.linalg.norm(rest - mc.target_m))
+    assert err <= 5e-5, f"{err * 1e6:.0f} µm from the target {(tid - held_tid) / 15:.0f} s after"

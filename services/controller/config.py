@@ -62,7 +62,6 @@ class ControllerConfig:
         "move_timeout_s": (0.1, 600.0),
         "move_stale_s": (0.01, 10.0),
         "learn_gain": (0.0, 1.0),
-        "learn_first_gain": (0.0, 1.0),
         "learn_settle_s": (0.0, 10.0),
         "learn_samples": (1, 1000),
         "learn_deadband_m": (0.0, 0.005),
@@ -180,16 +179,13 @@ class ControllerConfig:
     # sampled integrator on a settled plant: e shrinks by (1 − gain) per update, monotonic for
     # gain ≤ 1 (no oscillation); no integration while the trap moves, the particle moves or
     # the trap is not applied, and the offset is clamped (and re-based when the centre is
-    # clamped into the workspace), so it cannot wind up. The first correction of a catch
-    # takes learn_first_gain of the error: it is the prior's error (PDMS 500 µm caught at
-    # z ≈ 45 mm rests 1.2 mm above the partial-wave prior), far above the locator's noise, and
-    # the particle, overdamped, is still settling towards its rest point when confirmed, so
-    # the error it shows is at most the whole: the step cannot overshoot. Later corrections,
-    # within a few tenths of a mm, take learn_gain (0.85 there left PS 20-30 µm off instead
-    # of 10-20: more of each sample's noise).
+    # clamped into the workspace), so it cannot wind up. Not more than 0.7: under the beam
+    # traps the rest point moves 1.1 × each centre step (PDMS 500 µm at z ≈ 45 mm: its height
+    # above the focus grows with the focus's depth), so e ← (1 − 1.1 g) e, and g = 1 overshot
+    # by 10 % (measured); 0.85 left PS 20-30 µm off instead of 10-20 (more of each sample's
+    # noise).
     rest_learning: bool = False
     learn_gain: float = 0.7
-    learn_first_gain: float = 1.0
     learn_settle_s: float = 0.3
     learn_samples: int = 4
     learn_deadband_m: float = 2.0e-5

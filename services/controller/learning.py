@@ -91,10 +91,17 @@ class Follow:
 
     def after(self, how: str, rest_m: np.ndarray, centre_step_m: np.ndarray,
               now_ns: int, trap_id: int) -> Follow:
-        """The check for the next correction: from where this one expected the particle (it
-        arrived: the mean rest point still lags its true rest point by the creep left) or
-        from where it rests (timeout: the rest point did not move rigidly with the trap)."""
-        base = self.expected_m if how == "arrived" else np.asarray(rest_m, dtype=float)
+        """The check for the next correction, from where the particle rests plus the creep
+        this one may still leave along its step (it arrived short of where it was expected:
+        the mean rest point still lags its true rest point by that much). Arrived beyond it
+        (a rest point that moves more than the centre, e.g. 1.1 × under a beam trap), or
+        timed out (not rigidly), the base is where it rests: measured from the expected point
+        instead, a next step in the opposite direction would wait for the timeout."""
+        rest = np.asarray(rest_m, dtype=float)
+        base = rest
+        size = float(np.linalg.norm(self.centre_step_m))
+        if how == "arrived" and size > 0.0:
+            base = rest + max(self.remaining_m(rest), 0.0) * self.centre_step_m / size
         return Follow(base + centre_step_m, np.asarray(centre_step_m, dtype=float), now_ns,
                       trap_id)
 

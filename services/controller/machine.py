@@ -668,8 +668,7 @@ class TrappingMachine:
         e = rest - self.target_m
         if float(np.linalg.norm(e)) <= cfg.learn_deadband_m:
             return
-        gain = cfg.learn_first_gain if self.learn_follow is None else cfg.learn_gain
-        new = learn_step(self.rest_offset, e, gain, cfg.learn_max_step_for(trap.kind),
+        new = learn_step(self.rest_offset, e, cfg.learn_gain, cfg.learn_max_step_for(trap.kind),
                          cfg.learn_max_offset_m)
         self.learn_clamps += int(new.clamped)
         self.rest_offset = new.offset_m
