@@ -41,7 +41,11 @@ the zone radius (hysteresis); a held particle that is merely unseen keeps its tr
 With ``rest_learning`` (and rest compensation off) the controller needs only the contrast: while
 holding it learns where the particle rests against the target (``target_m``, published in
 ControllerState) and moves the trap centre to target − offset (``_learn``: a bounded sampled
-integrator, config.py says what bounds it).
+integrator, config.py says what bounds it). A catch starts from the planned trap's rest-height
+prior (common.acoustics.plan), and the zone is then a capsule on the trap's vertical around the
+point each trap was placed for (``learning.zone_offset``): an unknown particle may rest anywhere
+in that window; the target is kept the window's height below the workspace's top so that both
+cameras see it wherever it rests.
 
 The operator's material picks the trap: positive contrast (PS) → "octahedron", negative
 (PDMS) → "focus" (paper, Section III). Every trap position is clamped into
