@@ -18,9 +18,11 @@ from services.controller.machine import HOLDING, TrappingMachine
 from tests.test_controller_machine import RIG, acquire, apply, arm, machine, now, pstate
 
 
-def held(b: np.ndarray, **cfg) -> tuple[TrappingMachine, np.ndarray, int]:
-    mc = machine(confirm_s=0.2, rest_learning=True, rest_compensation=False, **cfg)
-    arm(mc)
+def hold_in(mc: TrappingMachine, b: np.ndarray,
+            material: str = "positive") -> tuple[m.TrapCommand, int]:
+    """Arm ``mc``, catch, and feed the particle at rest at the first trap's centre + ``b``
+    until it is held; returns that trap command and the next trigger."""
+    arm(mc, material)
     (cmd,) = acquire(mc)
     apply(mc, cmd, now(3))
     tid = 4
@@ -28,6 +30,12 @@ def held(b: np.ndarray, **cfg) -> tuple[TrappingMachine, np.ndarray, int]:
         mc.particle(pstate(tid, cmd.position_m + b, (0, 0, 0)), now(tid))
         tid += 1
     assert mc.state == HOLDING
+    return cmd, tid
+
+
+def held(b: np.ndarray, **cfg) -> tuple[TrappingMachine, np.ndarray, int]:
+    mc = machine(confirm_s=0.2, rest_learning=True, rest_compensation=False, **cfg)
+    cmd, tid = hold_in(mc, b)
     return mc, cmd.position_m.copy(), tid
 
 
@@ -210,15 +218,8 @@ def test_a_particle_resting_mm_above_the_vortex_is_held_and_brought_to_the_targe
     3πμd/K for PS 400 µm at K ≈ 20 µN/m), the error never growing."""
     b = np.array([0.0, 0.0, height_m])
     mc = pw_machine(confirm_s=0.2, rest_learning=True, rest_compensation=False)
-    arm(mc)
-    (cmd,) = acquire(mc)
+    cmd, tid = hold_in(mc, b)
     assert cmd.kind == "vortex" and "rest_material" not in cmd.params
-    apply(mc, cmd, now(3))
-    tid = 4
-    while mc.state != HOLDING and tid < 40:
-        mc.particle(pstate(tid, cmd.position_m + b, (0, 0, 0)), now(tid))
-        tid += 1
-    assert mc.state == HOLDING
     target = mc.target_m.copy()
     prior = rest_height_prior_m("positive", "partial-wave")
     np.testing.assert_allclose(target, cmd.position_m + np.array([0.0, 0.0, prior]))
@@ -254,14 +255,7 @@ def test_a_particle_that_falls_out_of_the_window_is_lost():
     b = np.array([0.0, 0.0, 2.5e-3])
     for leaves in (np.array([2.0e-3, 0.0, 2.5e-3]), np.array([0.0, 0.0, -3.0e-3])):
         mc = pw_machine(confirm_s=0.2, rest_learning=True, rest_compensation=False)
-        arm(mc)
-        (cmd,) = acquire(mc)
-        apply(mc, cmd, now(3))
-        tid = 4
-        while mc.state != HOLDING and tid < 40:
-            mc.particle(pstate(tid, cmd.position_m + b, (0, 0, 0)), now(tid))
-            tid += 1
-        assert mc.state == HOLDING
+        cmd, tid = hold_in(mc, b)
         mc.particle(pstate(tid, cmd.position_m + leaves, (0, 0, 0)), now(tid))
         assert mc.state != HOLDING and "left the trapping zone" in mc.reason
 
@@ -324,15 +318,8 @@ def test_a_rest_point_that_moves_more_than_the_centre_is_still_learned_in_time()
     prior = rest_height_prior_m("negative", "partial-wave")
     b0 = np.array([0.0, 0.0, prior + 1.2e-3])  # rests 1.2 mm above the prior's point
     mc = pw_machine(confirm_s=0.2, rest_learning=True, rest_compensation=False)
-    arm(mc, "negative")
-    (cmd,) = acquire(mc)
+    cmd, tid = hold_in(mc, b0, "negative")
     c0 = cmd.position_m.copy()
-    apply(mc, cmd, now(3))
-    tid = 4
-    while mc.state != HOLDING and tid < 40:
-        mc.particle(pstate(tid, c0 + b0, (0, 0, 0)), now(tid))
-        tid += 1
-    assert mc.state == HOLDING
     held_tid, centre, pending = tid, c0.copy(), []
     for _ in range(15 * 3):  # 3 s of holding at 15 FPS, each trap applied 0.1 s after
         t = now(tid)
