@@ -31,6 +31,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import queue
 import signal
 import sys
@@ -604,5 +605,17 @@ def main(argv: list[str] | None = None) -> int:
         session.close()
 
 
+def exit_now(code: int) -> None:
+    """End the process with ``code`` once stdout and stderr are flushed, without the
+    interpreter's teardown: a Zenoh callback thread still inside the Rust library when
+    Python finalises is ended with pthread_exit, whose unwinding through Rust frames aborts
+    the process ("FATAL: exception not rethrown", exit 134: seen once in the test suite after
+    ``wait-held`` had printed its answer), turning a console command that worked into a
+    failure. The session is closed by then (``main``); nothing else is left to clean up."""
+    sys.stdout.flush()
+    sys.stderr.flush()
+    os._exit(code)
+
+
 if __name__ == "__main__":
-    sys.exit(main())
+    exit_now(main())
