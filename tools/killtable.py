@@ -38,6 +38,7 @@ import numpy as np
 
 from common import messages as m
 from common.keys import Topic
+from common.rig import load_rig
 from tools.ctl import Console, RefusedError, UnreachableError
 from tools.rigctl import REPO, LoopbackRig, Proc, wait_port
 from tools.trials import System, material_of
@@ -315,10 +316,11 @@ def kill_case(system: FailoverSystem, case: str, victims: list[str], watch_s: fl
 
 def transfer_case(system: FailoverSystem, watch_s: float, resume_s: float,
                   keep_m: float) -> KillRecord:
-    """Kill the gateway while it sends a hologram: a small move (0.3 mm up) is asked, and the
-    gateway is killed as soon as the first hologram of the move is published. The boards'
-    double buffer keeps the committed trap (a partial hologram never reaches the outputs);
-    restarted, the gateway gets the unapplied trap again and the move goes on."""
+    """Kill the gateway while it sends a hologram: a small move (0.3 mm up, or down near the
+    workspace's top) is asked, and the gateway is killed as soon as the first hologram of the
+    move is published. The boards' double buffer keeps the committed trap (a partial
+    hologram never reaches the outputs); restarted, the gateway gets the unapplied trap again
+    and the move goes on."""
     st = system.state()
     assert st is not None and st.state == "holding"
     trap_id = st.trap_id
@@ -334,7 +336,10 @@ def transfer_case(system: FailoverSystem, watch_s: float, resume_s: float,
     system.on_hologram = on
     t_kill = time.time_ns()
     try:
-        target = ref + np.array([0.0, 0.0, 3e-4])
+        # up, unless that leaves the workspace (a particle resting within 0.3 mm of its top:
+        # the controller refuses the move, and the case would test nothing)
+        up = ref[2] + 3e-4 <= load_rig().workspace.max_m[2]
+        target = ref + np.array([0.0, 0.0, 3e-4 if up else -3e-4])
         why = ""
         for _ in range(3):  # accepted, or refused with a reason that may be transient
             refused = system.command("move", position_m=target)
