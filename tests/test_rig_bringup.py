@@ -46,7 +46,11 @@ class Rig:
         self.port, self.can_port = port or free_port(), free_port()
         self.endpoint = loopback_endpoint(self.port)
         self.log_dir = tmp / "log"
-        argv = ["bash", str(RIG_SH), *flags, "--endpoint", self.endpoint,
+        # SIGINT back to its default for rig.sh (env execs bash: same PID): a test run
+        # started from a background job inherits SIGINT ignored, and a shell cannot trap a
+        # signal ignored at its start, so the Ctrl-C test would wait in vain (it did, twice)
+        argv = ["env", "--default-signal=INT", "bash", str(RIG_SH), *flags,
+                "--endpoint", self.endpoint,
                 "--can-port", str(self.can_port), "--log-dir", str(self.log_dir)]
         out = open(tmp / "rig-sh.out", "wb")  # noqa: SIM115 - closed below
         env = {**os.environ, "ACOUSTRAP_PYTHON": sys.executable, "OPENBLAS_NUM_THREADS": "1"}

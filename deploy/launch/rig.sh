@@ -243,6 +243,12 @@ stop_all() {
 trap stop_all INT TERM
 
 say "role $ROLE$([ $SIM = 1 ] && echo ' (simulated rig)'), log $LOG"
+# A signal ignored when a non-interactive shell starts cannot be trapped (a command started
+# with & from a script inherits SIGINT ignored): say so, Ctrl-C will not stop this rig.
+if [ "$(trap -p INT)" != "trap -- 'stop_all' SIGINT" ]; then
+  say "SIGINT was ignored by whoever started rig.sh: Ctrl-C cannot stop it, SIGTERM does" \
+      "(start it as 'env --default-signal=INT bash rig.sh ...' from a background job)"
+fi
 for entry in "${PROCS[@]}"; do
   start "$entry"
   name="${entry%%:*}"
