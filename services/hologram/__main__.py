@@ -77,7 +77,6 @@ class HologramService(Service):
         except CommandRefusedError as exc:
             self.error(f"refused trap command: {exc}", counter="refused")
             return
-        self.pub.put(holo)
         synth_ms = self.builder.last_synth_s * 1e3
         self.synth_ms_max = max(self.synth_ms_max, synth_ms)
         self.count(f"holograms.{cmd.kind}")
@@ -90,6 +89,9 @@ class HologramService(Service):
             "centre_m": None if self.builder.last_centre_m is None
             else [float(v) for v in self.builder.last_centre_m],
         }
+        # published last: whoever receives it and then asks the status finds it there (a test
+        # that did so raced the bookkeeping, 1 run in 3)
+        self.pub.put(holo)
 
     def details(self) -> Any:
         builder = getattr(self, "builder", None)  # the status queryable exists before setup()
