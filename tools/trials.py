@@ -91,6 +91,9 @@ class TrialRecord:
     deviation_m: float | None
     t_dip_s: float | None  # the timing service's medians and p90 at the end of the trial
     t_trans_s: float | None
+    # this trial's own capture → commit (its Applied traces); the timing service's 30-s window
+    # when it has none: that window still holds the earlier trials' samples, and with one trap
+    # command per drop a slow drop weighed on the next ones' figures
     frame_to_field_s: float | None
     t_dip_p90_s: float | None
     t_trans_p90_s: float | None
@@ -596,6 +599,8 @@ def run_trial(system: System, trial: int, seed: int, material: str, label: str,
     else:
         outcome = f"timeout in {state}"
     system.command("disarm")
+    stage_samples = obs.stages.snapshot()
+    own_f2f = stage_samples.get(stages.TOTAL) or []
     after = system.drop_breakdown()
     dropped = {k: v - dropped_before.get(k, 0) for k, v in after.items()
                if v - dropped_before.get(k, 0) > 0}
@@ -608,16 +613,18 @@ def run_trial(system: System, trial: int, seed: int, material: str, label: str,
         particle_position_m=particle, trap_position_m=trap, deviation_m=deviation,
         t_dip_s=_median(estimate.t_dip) if estimate else None,
         t_trans_s=_median(estimate.t_trans) if estimate else None,
-        frame_to_field_s=_median(estimate.frame_to_field) if estimate else None,
+        frame_to_field_s=float(np.median(own_f2f)) if own_f2f
+        else _median(estimate.frame_to_field) if estimate else None,
         t_dip_p90_s=_p90(estimate.t_dip) if estimate else None,
         t_trans_p90_s=_p90(estimate.t_trans) if estimate else None,
-        frame_to_field_p90_s=_p90(estimate.frame_to_field) if estimate else None,
+        frame_to_field_p90_s=float(np.percentile(own_f2f, 90)) if own_f2f
+        else _p90(estimate.frame_to_field) if estimate else None,
         trap_commands=n_traps,
         frames_dropped=max(0, sum(dropped.values())),
         frames_dropped_by=dropped,
         real_time_factor=float(np.mean(rtf)) if rtf else None,
         duration_s=end - t_start,
-        stages_s=obs.stages.snapshot(),
+        stages_s=stage_samples,
         target_position_m=None if target_m is None else np.asarray(target_m).tolist(),
         **errors,
         **moved,
@@ -642,10 +649,20 @@ def summarise(records: list[TrialRecord], estimate: m.TimingEstimate | None) -> 
 
     def lat(name: str) -> dict[str, Any]:
         """median_s / p90_s: medians over the trials of the timing service's per-trial
-        median and p90 (its window is shorter than a run); window_*: its last window."""
+        median and p90 (its window is shorter than a run), for frame → field the median and
+        p90 of every trap command's own capture → commit; window_*: its last window."""
         stat = getattr(estimate, name) if estimate is not None else None
         medians = [v for r in records if (v := getattr(r, f"{name}_s")) is not None]
         p90s = [v for r in records if (v := getattr(r, f"{name}_p90_s")) is not None]
+        pooled = [v for r in records for v in r.stages_s.get(stages.TOTAL, [])]
+        if name == "frame_to_field" and pooled:
+            # every trap command's own capture → commit, over all drops (one or two per drop:
+            # a median of per-drop p90s would be a median again)
+            return {"median_s": _pct(pooled, 50), "p90_s": _pct(pooled, 90),
+                    "window_median_s": stat.median_s if stat is not None else None,
+                    "window_p90_s": stat.p90_s if stat is not None else None,
+                    "window_count": stat.count if stat is not None else 0,
+                    "source": "traces"}
         return {
             "median_s": _pct(medians, 50),
             "p90_s": _pct(p90s, 50),
@@ -726,7 +743,8 @@ def table(records: list[TrialRecord], summary: dict[str, Any]) -> str:
         f"success {s['trapped']}/{s['trials']} ({100 * s['success_rate']:.0f} %)   deviation "
         f"median {_num(s['deviation_median_m'], 1e3)} mm, p90 {_num(s['deviation_p90_m'], 1e3)} "
         f"mm   time to trap median {_num(s['time_to_trap_median_s'], 1, '.2f')} s",
-        "latency, median over trials of the per-trial median / p90 (ms): "
+        "latency, median / p90 (ms; t_dip and t_trans: over the trials, of the timing "
+        "service's per-trial figures; frame_to_field: over every trap command's own trace): "
         + "   ".join(
             f"{name} {_num(s[name]['median_s'], 1e3, '.1f')} / {_num(s[name]['p90_s'], 1e3, '.1f')}"
             f" ({s[name]['source']})"
