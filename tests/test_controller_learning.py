@@ -312,9 +312,12 @@ def test_a_rest_point_that_moves_more_than_the_centre_is_still_learned_in_time()
     lowering the centre by Δ lowers the rest point by 1.1 Δ (PDMS 500 µm at z ≈ 45 mm; PS in
     the vortex 1.08 Δ). Each step then arrives beyond where it was expected, and the next one
     may point back: it must be measured from where the particle rests, not wait for the
-    follow timeout (5 s). (A rest point moving less than 0.9 Δ does wait for it: the check
+    follow timeout (5 s). Exaggerated here to 1.8 Δ, so that at gain 0.7 every step
+    overshoots by a quarter of the error (0.7 × 1.8 = 1.26) and the next points back while
+    the error is still large: measured from the expected point instead, the second step
+    waits for the timeout. (A rest point moving less than 0.9 Δ does wait for it: the check
     cannot tell it from one still creeping; the slow-plant test is why.)"""
-    gain_on_centre = 1.1
+    gain_on_centre = 1.8
     prior = rest_height_prior_m("negative", "partial-wave")
     b0 = np.array([0.0, 0.0, prior + 1.2e-3])  # rests 1.2 mm above the prior's point
     mc = pw_machine(confirm_s=0.2, rest_learning=True, rest_compensation=False)

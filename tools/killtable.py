@@ -338,7 +338,7 @@ def transfer_case(system: FailoverSystem, watch_s: float, resume_s: float,
     try:
         # up, unless that leaves the workspace (a particle resting within 0.3 mm of its top:
         # the controller refuses the move, and the case would test nothing)
-        up = ref[2] + 3e-4 <= load_rig().workspace.max_m[2]
+        up = ref[2] + 3e-4 <= load_rig(overrides=system.rig.rig_set).workspace.max_m[2]
         target = ref + np.array([0.0, 0.0, 3e-4 if up else -3e-4])
         why = ""
         for _ in range(3):  # accepted, or refused with a reason that may be transient

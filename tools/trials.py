@@ -337,14 +337,10 @@ class System:
                 return st
         return None
 
-    def drop_counters(self) -> int:
-        """Frames lost so far: the simulator's dropped and late frames, those its camera
-        model's frame buffer lost, and the stale frames the cameras and the locator dropped
-        (status counters)."""
-        return sum(self.drop_breakdown().values())
-
     def drop_breakdown(self) -> dict[str, int]:
-        """:meth:`drop_counters` per ``service[/instance].counter`` (where frames are lost)."""
+        """Frames lost so far, per ``service[/instance].counter``: the simulator's dropped and
+        late frames, those its camera model's frame buffer lost, and the stale frames the
+        cameras and the locator dropped (status counters)."""
         out: dict[str, int] = {}
         for service, inst in (("simulator", None), ("camera", "H"), ("camera", "V"),
                               ("locator", None)):
@@ -600,7 +596,10 @@ def run_trial(system: System, trial: int, seed: int, material: str, label: str,
         outcome = f"timeout in {state}"
     system.command("disarm")
     stage_samples = obs.stages.snapshot()
-    own_f2f = stage_samples.get(stages.TOTAL) or []
+    own_f2f = stage_samples.get(stages.TOTAL) or []  # this drop's trap commands' traces
+    f2f_median, f2f_p90 = ((_pct(own_f2f, 50), _pct(own_f2f, 90)) if own_f2f else
+                           (_median(estimate.frame_to_field), _p90(estimate.frame_to_field))
+                           if estimate else (None, None))
     after = system.drop_breakdown()
     dropped = {k: v - dropped_before.get(k, 0) for k, v in after.items()
                if v - dropped_before.get(k, 0) > 0}
@@ -613,12 +612,10 @@ def run_trial(system: System, trial: int, seed: int, material: str, label: str,
         particle_position_m=particle, trap_position_m=trap, deviation_m=deviation,
         t_dip_s=_median(estimate.t_dip) if estimate else None,
         t_trans_s=_median(estimate.t_trans) if estimate else None,
-        frame_to_field_s=float(np.median(own_f2f)) if own_f2f
-        else _median(estimate.frame_to_field) if estimate else None,
+        frame_to_field_s=f2f_median,
         t_dip_p90_s=_p90(estimate.t_dip) if estimate else None,
         t_trans_p90_s=_p90(estimate.t_trans) if estimate else None,
-        frame_to_field_p90_s=float(np.percentile(own_f2f, 90)) if own_f2f
-        else _p90(estimate.frame_to_field) if estimate else None,
+        frame_to_field_p90_s=f2f_p90,
         trap_commands=n_traps,
         frames_dropped=max(0, sum(dropped.values())),
         frames_dropped_by=dropped,
@@ -647,29 +644,26 @@ def summarise(records: list[TrialRecord], estimate: m.TimingEstimate | None) -> 
     ttt = [r.time_to_trap_s for r in ok if r.time_to_trap_s is not None]
     rtf = [r.real_time_factor for r in records if r.real_time_factor is not None]
 
-    def lat(name: str) -> dict[str, Any]:
-        """median_s / p90_s: medians over the trials of the timing service's per-trial
-        median and p90 (its window is shorter than a run), for frame → field the median and
-        p90 of every trap command's own capture → commit; window_*: its last window."""
+    def lat(name: str, samples: list[float] | None = None) -> dict[str, Any]:
+        """median_s / p90_s: of ``samples`` when given (every trap command's own trace: with
+        one or two per drop a median of per-drop p90s would be a median again), else medians
+        over the trials of the timing service's per-trial median and p90 (its window is
+        shorter than a run); window_*: its last window."""
         stat = getattr(estimate, name) if estimate is not None else None
-        medians = [v for r in records if (v := getattr(r, f"{name}_s")) is not None]
-        p90s = [v for r in records if (v := getattr(r, f"{name}_p90_s")) is not None]
-        pooled = [v for r in records for v in r.stages_s.get(stages.TOTAL, [])]
-        if name == "frame_to_field" and pooled:
-            # every trap command's own capture → commit, over all drops (one or two per drop:
-            # a median of per-drop p90s would be a median again)
-            return {"median_s": _pct(pooled, 50), "p90_s": _pct(pooled, 90),
-                    "window_median_s": stat.median_s if stat is not None else None,
-                    "window_p90_s": stat.p90_s if stat is not None else None,
-                    "window_count": stat.count if stat is not None else 0,
-                    "source": "traces"}
+        if samples:
+            median, p90, source = _pct(samples, 50), _pct(samples, 90), "traces"
+        else:
+            median = _pct([v for r in records if (v := getattr(r, f"{name}_s")) is not None], 50)
+            p90 = _pct([v for r in records if (v := getattr(r, f"{name}_p90_s")) is not None],
+                       50)
+            source = stat.source if stat is not None else "none"
         return {
-            "median_s": _pct(medians, 50),
-            "p90_s": _pct(p90s, 50),
+            "median_s": median,
+            "p90_s": p90,
             "window_median_s": stat.median_s if stat is not None else None,
             "window_p90_s": stat.p90_s if stat is not None else None,
             "window_count": stat.count if stat is not None else 0,
-            "source": stat.source if stat is not None else "none",
+            "source": source,
         }
 
     moves = [r for r in records if r.move_kept is not None]
@@ -699,7 +693,8 @@ def summarise(records: list[TrialRecord], estimate: m.TimingEstimate | None) -> 
         if records else None,
         "t_dip": lat("t_dip"),
         "t_trans": lat("t_trans"),
-        "frame_to_field": lat("frame_to_field"),
+        "frame_to_field": lat("frame_to_field",
+                              [v for r in records for v in r.stages_s.get(stages.TOTAL, [])]),
         "real_time_factor_mean": float(np.mean(rtf)) if rtf else None,
         "real_time_factor_min": float(np.min(rtf)) if rtf else None,
         "frames_dropped": int(sum(r.frames_dropped for r in records)),

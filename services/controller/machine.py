@@ -315,14 +315,15 @@ class TrappingMachine:
         rests under the clamped centre (centre + offset), so the integrator does not wind up
         against the workspace's edge."""
         rest = np.asarray(rest_m, dtype=float).copy()
+        # learning: the point stays the rest window's height inside the workspace (the
+        # cameras' common view), so that wherever in the window the particle rests both
+        # cameras see it (above camera H's view it could never be confirmed)
         below, above = self.cfg.rest_window_m()
-        if above or below:
-            # learning: wherever in the window the particle rests, it stays inside the
-            # workspace (the cameras' common view): a particle resting above camera H's
-            # view is seen by one camera only and can never be confirmed
-            lo, hi = self.rig.workspace.min_m[2] + below, self.rig.workspace.max_m[2] - above
-            if lo <= hi and not lo <= rest[2] <= hi:
-                rest[2] = min(max(rest[2], lo), hi)
+        lo, hi = self.rig.workspace.min_m[2] + below, self.rig.workspace.max_m[2] - above
+        if lo <= hi and not lo <= rest[2] <= hi:
+            rest[2] = min(max(rest[2], lo), hi)
+            self.last_note = (f"rest point kept {_mm(above if rest[2] == hi else below)} "
+                              f"inside the workspace (the rest window): {_mm(rest)}")
         centre, clamped = clamp_to_workspace(self.rig, rest - self.rest_offset)
         if clamped:
             self.clamps += 1
