@@ -27,7 +27,7 @@ equilibrium).
 ``[{"kind": "vortex", "params": {"level": 0.09}}, {"kind": "vortex", "params":
 {"charge": 2, "level": 0.135}}]``; their rest tables are computed on first use, a few CPU-s).
 ``--carry X,Y,Z`` (mm, repeatable) carries a particle held at each such start to the axis at
-the same depth in trap steps of ``v · --carry-period-s`` at each of ``--carry-speeds`` mm/s
+the same depth (``--carry X,Y,Z:X2,Y2,Z2``: to that point instead) in trap steps of ``v · --carry-period-s`` at each of ``--carry-speeds`` mm/s
 (the rest table re-places the trap at every step, as ``services/controller/carry.py`` does)
 and reports whether it was kept, its largest lag and the drag-limited speed
 (:func:`services.controller.carry.drag_limited_speed_m_s`) that the start's stiffness gives.
@@ -380,11 +380,13 @@ def build_jobs(args: argparse.Namespace, rig: RigConfig, kind: str,
                             else None))
     axis = np.array([rig.array.nx, rig.array.ny]) * rig.array.pitch_m / 2
     for text in args.carry:
-        x, y, z = (1e-3 * float(v) for v in text.split(","))
+        start_text, _, end_text = text.partition(":")
+        x, y, z = (1e-3 * float(v) for v in start_text.split(","))
+        end = ((float(axis[0]), float(axis[1]), z) if not end_text
+               else tuple(1e-3 * float(v) for v in end_text.split(",")))
         for v in args.carry_speeds:
             jobs.append(Job("carry", (x, y, z), kind, params, f"carry {text}",
-                            end_m=(float(axis[0]), float(axis[1]), z), speed_m_s=1e-3 * v,
-                            period_s=args.carry_period_s))
+                            end_m=end, speed_m_s=1e-3 * v, period_s=args.carry_period_s))
     return jobs
 
 
@@ -456,8 +458,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--catch-from-mm", type=float, default=None,
                     help="release height of a catch (default: the workspace's top)")
     ap.add_argument("--variants", default="", help="JSON list of {kind, params} for failures")
-    ap.add_argument("--carry", action="append", default=[], metavar="X,Y,Z",
-                    help="carry from this held point (mm) to the axis at its depth")
+    ap.add_argument("--carry", action="append", default=[], metavar="X,Y,Z[:X,Y,Z]",
+                    help="carry from this held point (mm) to the axis at its depth, or to "
+                         "the point after ':'")
     ap.add_argument("--carry-speeds", type=float, nargs="+", default=[1.0, 3.0, 10.0],
                     help="mm/s")
     ap.add_argument("--carry-period-s", type=float, default=0.09,
