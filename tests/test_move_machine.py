@@ -4,6 +4,7 @@ machine, simulated clock; the particle follows the applied trap with a first-ord
 from __future__ import annotations
 
 import math
+from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -84,11 +85,13 @@ def move(mc: TrappingMachine, target, t_ns: int, **kw) -> m.ControllerState | st
 
 
 def run_move(mc: TrappingMachine, start: np.ndarray, tid: int, tau_s: float = 0.03,
-             lag_extra: float = 1.0, t_trans_s: float = 0.09, frames: int = 200
+             lag_extra: float = 1.0, t_trans_s: float = 0.09, frames: int = 200,
+             applied_log: list[np.ndarray] | None = None
              ) -> tuple[list[np.ndarray], list[m.TrapCommand]]:
     """Simulate: the particle relaxes toward the applied trap with time constant tau_s (× a
     factor ``lag_extra`` on the step it makes), each trap applied t_trans_s after it was sent;
-    the machine sees the particle every frame and ticks every 20 ms."""
+    the machine sees the particle every frame and ticks every 20 ms (``applied_log`` gets the
+    applied trap's position at every tick)."""
     p = np.array(start, float)
     applied = None
     pending: list[tuple[int, m.TrapCommand]] = []
@@ -108,6 +111,8 @@ def run_move(mc: TrappingMachine, start: np.ndarray, tid: int, tau_s: float = 0.
         if applied is not None:
             p = p + (applied.position_m - p) * (1 - math.exp(-dt / tau_s)) / lag_extra
         path.append(p.copy())
+        if applied_log is not None:
+            applied_log.append(start if applied is None else applied.position_m)
         outs = [mc.tick(t)]
         if t >= next_frame:
             next_frame += FRAME_NS
@@ -261,3 +266,105 @@ def test_stiffness_scales_with_the_square_of_the_measured_amplitude():
     assert stiffness_scale(65.0, 50.0) == pytest.approx(1.69)
     with pytest.raises(ValueError, match="source_pa_m = nan"):
         stiffness_scale(float("nan"), 50.0)
+
+
+# -- the speed governor (beam traps) ----------------------------------------------------
+
+
+def test_the_focal_null_is_lambda_z_over_d():
+    """First null of a square aperture's focal spot: sinc(D x / (λ z)) = 0 at x = λ z / D."""
+    from services.controller.carry import focal_null_radius_m
+
+    lam = RIG.wavelength_m
+    assert focal_null_radius_m(lam, 0.045, 0.050) == pytest.approx(lam * 0.9)
+    assert 0.57e-3 < focal_null_radius_m(lam, 0.045, 0.050) < 0.59e-3
+    with pytest.raises(ValueError, match="depth_m = 0"):
+        focal_null_radius_m(lam, 0, 0.05)
+    g = mc_cfg_governor(0.045)
+    assert g.lateral_lag_m == pytest.approx(0.6 * lam * 0.045 / (RIG.array.nx * RIG.array.pitch_m))
+
+
+def mc_cfg_governor(depth_m: float):
+    from services.controller.config import ControllerConfig
+
+    return ControllerConfig().governor_config(RIG, depth_m)
+
+
+def test_the_governor_weighs_the_lag_against_an_ellipsoid_and_rises_only_when_it_has_shown():
+    from services.controller.carry import Governor, GovernorConfig
+
+    g = Governor(GovernorConfig(lateral_lag_m=3e-4, axial_lag_m=6e-4, raise_every_s=0.25),
+                 max_speed_m_s=3e-3, reference_m=np.zeros(3))
+    assert g.lag_ratio(np.array([3e-4, 0, 0])) == pytest.approx(1.0)
+    assert g.lag_ratio(np.array([0, 0, -6e-4])) == pytest.approx(1.0)
+    assert g.lag_ratio(np.array([1.8e-4, 2.4e-4, 0])) == pytest.approx(1.0)
+    z = np.zeros(3)
+    down = np.array([0.0, 0.0, -1.0])
+    # small lag: one raise per raise_every_s, never above the ceiling
+    v = g.update(1e-3, z, z, down, 0.0, now_ns=T0 + 3 * 10**8)
+    assert v == pytest.approx(1.4e-3)
+    assert g.update(v, z, z, down, 0.0, now_ns=T0 + 4 * 10**8) == v  # too soon
+    v = 2.9e-3
+    assert g.update(v, z, z, down, 0.0, now_ns=T0 + 6 * 10**8) == pytest.approx(3e-3)
+    # the particle 0.9 mm above its trap's rest point while going down: cut at once, by 1/r
+    g2 = Governor(GovernorConfig(3e-4, 6e-4, smoothing=1.0), 3e-3, np.zeros(3))
+    v = g2.update(3e-3, np.array([0, 0, 0.0]), np.array([0, 0, 0.9e-3]), down, 0.0, T0)
+    assert v == pytest.approx(3e-3 / 1.5) and g2.cuts == 1
+    # the rest-table error at the start is not lag
+    g3 = Governor(GovernorConfig(3e-4, 6e-4, smoothing=1.0), 3e-3, np.array([0, 0, 1e-3]))
+    assert g3.update(1e-3, np.array([0, 0, 1e-3]), z, down, 0.0, T0 + 10**9) > 1e-3
+
+
+def test_the_governor_raises_a_stiffly_held_carry_to_the_step_limit():
+    """A design stiffness 250 × too low (design speed ≈ 0.7 mm/s) on a particle that follows
+    within τ = 20 ms: the measured lag is small, so the speed rises to the step limit."""
+    mc = machine(confirm_s=0.2, move_stiffness_focus_n_m=2e-5)
+    arm(mc, "negative")
+    (cmd,) = acquire(mc)
+    apply(mc, cmd, now(3))
+    hold_sequence(mc, 4, 6, cmd.position_m)
+    start, tid = cmd.position_m, 10
+    target = start + np.array([0.010, 0.0, 0.0])
+    st = move(mc, target, now(tid))
+    assert "governed by the lag" in st.reason
+    design = mc.details()["move"]["speed_m_s"]
+    assert design < 1e-3
+    run_move(mc, start, tid, tau_s=0.02, frames=300)
+    assert mc.state == HOLDING and "arrived" in mc.reason
+    gov = mc.last_move["governor"]
+    step_limit = 3e-4 / RIG.timing.t_trans_default_s
+    assert gov["final_speed_m_s"] == pytest.approx(step_limit)
+    assert gov["cuts"] == 0 and gov["raises"] >= 4
+    assert mc.last_move["duration_s"] < 0.5 * 0.010 / design  # at the design speed: 14 s
+
+
+def test_the_governor_slows_a_sluggish_particle_to_the_allowed_lag():
+    """A particle with τ = 0.4 s (the drag over a stiffness ~20 × lower than the design's) at
+    the step-limited 3.3 mm/s would trail its trap by v τ ≈ 1.3 mm, four times the allowed
+    0.31 mm (0.6 λ z / D at z = 40 mm): the governor slows the carry until v τ + step/2 ≈ the
+    allowed lag, and the particle arrives."""
+    mc, cmd, tid = held_machine("negative")
+    start = cmd.position_m
+    target = start + np.array([0.0, 0.006, 0.0])
+    move(mc, target, now(tid))
+    assert mc.details()["move"]["speed_m_s"] == pytest.approx(3e-4 / RIG.timing.t_trans_default_s)
+    allowed = mc_cfg_governor(float(target[2])).lateral_lag_m
+    log: list[np.ndarray] = []
+    path, _ = run_move(mc, start, tid, tau_s=0.4, frames=400, applied_log=log)
+    assert mc.state == HOLDING and "arrived" in mc.reason and mc.last_move["kept"]
+    gov = mc.last_move["governor"]
+    assert gov["cuts"] >= 1
+    assert gov["final_speed_m_s"] < 1.2e-3  # ≈ δ / (τ + T/2) = 0.7 mm/s, not 3.3
+    lag = np.array(log)[:, 1] - np.array(path[1:])[:, 1]  # the applied trap − the particle
+    # at the design speed it would have reached 1.3 mm; after the first cuts (2 s) it stays
+    # within a step of the allowed lag
+    assert lag.max() < 1.3e-3
+    assert lag[100:].max() < allowed + 3e-4
+    # without the governor: the same particle trails by more (the carrot's lead bounds it)
+    mc2, _, tid2 = held_machine("negative")
+    mc2.cfg = replace(mc2.cfg, move_governor=False)
+    move(mc2, target, now(tid2))
+    log2: list[np.ndarray] = []
+    path2, _ = run_move(mc2, start, tid2, tau_s=0.4, frames=400, applied_log=log2)
+    lag2 = np.array(log2)[:, 1] - np.array(path2[1:])[:, 1]
+    assert lag2[100:].max() > 1.5 * lag[100:].max()

@@ -27,7 +27,8 @@ equilibrium).
 ``[{"kind": "vortex", "params": {"level": 0.09}}, {"kind": "vortex", "params":
 {"charge": 2, "level": 0.135}}]``; their rest tables are computed on first use, a few CPU-s).
 ``--carry X,Y,Z`` (mm, repeatable) carries a particle held at each such start to the axis at
-the same depth (``--carry X,Y,Z:X2,Y2,Z2``: to that point instead) in trap steps of ``v · --carry-period-s`` at each of ``--carry-speeds`` mm/s
+the same depth (``--carry X,Y,Z:X2,Y2,Z2``: to that point instead) in trap steps of
+``v · --carry-period-s`` at each of ``--carry-speeds`` mm/s
 (the rest table re-places the trap at every step, as ``services/controller/carry.py`` does)
 and reports whether it was kept, its largest lag and the drag-limited speed
 (:func:`services.controller.carry.drag_limited_speed_m_s`) that the start's stiffness gives.

@@ -27,6 +27,25 @@ arrives t_trans after the command). A particle that lags therefore stops the car
 until it catches up. When the particle is off the path by more than ``replan_lag_m`` (it
 lagged sideways, or was pushed), the path is re-planned from where it is to the remaining
 waypoints at ``replan_slowdown`` × the speed, at most ``max_replans`` times.
+
+**Speed governor** (``Governor``; beam traps: vortex and focus). The design stiffness is a
+guess for a particle the controller has not met (the partial-wave traps are driven below full
+level and their stiffness depends on the particle's size and material, which the operator does
+not give). So the carry starts at the design speed and then *measures* how far the particle
+trails the applied trap: the drag lag of a particle following a trap moving at v is v τ, τ =
+β/K its relaxation time, so the lag says whether the trap keeps it. The lag vector e = (the
+applied trap's rest point − the particle) − (the same at the start: the rest table's error is
+not lag) is weighed against an ellipsoid of allowed lag, δ_lat sideways and δ_ax along z:
+r = |(e_x, e_y)| / δ_lat ⊕ e_z / δ_ax, with half a trap step added along the path (the step's
+own share of the mean lag; the particle's largest distance from the trap is about v τ + one
+step). r is smoothed over states; above 1 the speed drops at once by 1/r (at least × 0.6),
+below ``raise_below`` it rises by ``raise_factor`` at most once per ``raise_every_s`` (a
+little longer than the lag's response, τ + t_dip + t_trans ≈ 0.2 s), never above the step
+limit or the cap. δ_lat is a fraction of the beam's focal spot: the first null of a square
+aperture D at depth z is λ z / D from the axis (Goodman, *Introduction to Fourier Optics*,
+§4.4: the sinc of the aperture's transform), and the restoring force of a focus or a vortex's
+core wall peaks inside it; along z a beam trap's well is the focal depth, several mm, so δ_ax
+is a length of its own. (The octahedron, a cage λ/2 across, keeps its design speed.)
 """
 
 from __future__ import annotations
@@ -101,6 +120,70 @@ def speed_limit_m_s(stiffness_n_m: float, lag_m: float, diameter_m: float,
     return SpeedLimit(limits[by], drag, step, cap_m_s, by)
 
 
+def focal_null_radius_m(wavelength_m: float, depth_m: float, aperture_m: float) -> float:
+    """Distance (m) from the axis to the first null of the focal spot of a square aperture
+    of side ``aperture_m`` focused at ``depth_m``: λ z / D (module docstring)."""
+    if not (wavelength_m > 0 and depth_m > 0 and aperture_m > 0):
+        raise ValueError(f"focal_null_radius_m: wavelength_m = {wavelength_m!r}, depth_m = "
+                         f"{depth_m!r}, aperture_m = {aperture_m!r}: all must be > 0")
+    return wavelength_m * depth_m / aperture_m
+
+
+@dataclass(frozen=True)
+class GovernorConfig:
+    """Bounds of the speed governor (module docstring; m, s, m/s)."""
+
+    lateral_lag_m: float
+    axial_lag_m: float
+    raise_factor: float = 1.4
+    raise_below: float = 0.7
+    raise_every_s: float = 0.25
+    min_speed_m_s: float = 1e-4
+    smoothing: float = 0.5  # weight of the newest lag ratio
+
+
+@dataclass
+class Governor:
+    """Adapts a carry's speed to the lag the particle shows (module docstring)."""
+
+    cfg: GovernorConfig
+    max_speed_m_s: float
+    reference_m: np.ndarray  # the lag vector at the start (rest-table error, not drag)
+    ratio: float | None = None  # smoothed lag / allowed
+    raised_ns: int = 0
+    raises: int = 0
+    cuts: int = 0
+    peak_ratio: float = 0.0
+
+    def lag_ratio(self, lag_m: np.ndarray) -> float:
+        """|lag| in units of the allowed ellipsoid (1 on its surface)."""
+        e = np.asarray(lag_m, float)
+        return math.hypot(math.hypot(e[0], e[1]) / self.cfg.lateral_lag_m,
+                          e[2] / self.cfg.axial_lag_m)
+
+    def update(self, speed_m_s: float, rest_point_m: np.ndarray, particle_m: np.ndarray,
+               direction: np.ndarray, step_m: float, now_ns: int) -> float:
+        """The new speed (m/s) after one state: the particle at ``particle_m`` in the trap
+        whose rest point is ``rest_point_m``, the path's unit ``direction`` there, the
+        current trap step (m)."""
+        lag = (np.asarray(rest_point_m, float) - np.asarray(particle_m, float)
+               - self.reference_m + 0.5 * step_m * np.asarray(direction, float))
+        r = self.lag_ratio(lag)
+        w = self.cfg.smoothing
+        self.ratio = r if self.ratio is None else w * r + (1 - w) * self.ratio
+        self.peak_ratio = max(self.peak_ratio, self.ratio)
+        if self.ratio > 1.0:
+            self.cuts += 1
+            self.raised_ns = now_ns  # no raise until the cut has shown
+            return max(self.cfg.min_speed_m_s, speed_m_s * max(0.6, 1.0 / self.ratio))
+        if (self.ratio < self.cfg.raise_below and speed_m_s < self.max_speed_m_s
+                and (now_ns - self.raised_ns) * 1e-9 >= self.cfg.raise_every_s):
+            self.raised_ns = now_ns
+            self.raises += 1
+            return min(self.max_speed_m_s, speed_m_s * self.cfg.raise_factor)
+        return speed_m_s
+
+
 @dataclass
 class Path:
     """A polyline (N ≥ 2 points, m) with arc-length parametrisation."""
@@ -139,6 +222,15 @@ class Path:
                 best = (float(self.cum[i] + t * math.sqrt(ll)), d)
         return best
 
+    def direction_at(self, s_m: float) -> np.ndarray:
+        """The unit tangent of the segment at arc length ``s_m`` (zeros on a zero-length
+        path)."""
+        s = min(max(s_m, 0.0), self.length_m)
+        i = int(np.clip(np.searchsorted(self.cum, s, side="right") - 1, 0, len(self.cum) - 2))
+        d = self.points[i + 1] - self.points[i]
+        n = float(np.linalg.norm(d))
+        return d / n if n > 0 else np.zeros(3)
+
     def remaining_from(self, s_m: float) -> np.ndarray:
         """The waypoints still ahead of arc length ``s_m`` (their index > the segment's)."""
         i = int(np.searchsorted(self.cum, s_m, side="right"))
@@ -170,6 +262,20 @@ class Carrier:
     t_cmd_ns: int = 0  # when it was commanded
     replans: int = 0
     max_off_path_m: float = 0.0
+    governor: Governor | None = None  # beam traps: the speed follows the measured lag
+    placed_s_m: dict[int, float] = field(default_factory=dict)  # trap id → its arc length
+
+    def observe(self, trap_id: int, rest_point_m: np.ndarray, particle_m: np.ndarray,
+                update_period_s: float, now_ns: int) -> None:
+        """One state of the particle in the applied trap (id, its rest point): the governor
+        adapts the speed (no-op without one, or for a trap this carry did not place)."""
+        g = self.governor
+        if g is None or trap_id not in self.placed_s_m or self.at_end():
+            return
+        s = self.placed_s_m[trap_id]
+        step = min(self.speed_m_s * update_period_s, self.cfg.max_step_m)
+        self.speed_m_s = g.update(self.speed_m_s, rest_point_m, particle_m,
+                                  self.path.direction_at(s), step, now_ns)
 
     @property
     def target_m(self) -> np.ndarray:
@@ -185,6 +291,9 @@ class Carrier:
         ahead = self.path.remaining_from(s_p)
         self.path = Path(np.vstack([np.asarray(particle_m, float), ahead]))
         self.speed_m_s *= self.cfg.replan_slowdown
+        if self.governor is not None:  # what lagged sideways once may again: a lower ceiling
+            self.governor.max_speed_m_s *= self.cfg.replan_slowdown
+        self.placed_s_m.clear()  # arc lengths of the old path
         self.s_cmd_m, self.t_cmd_ns = 0.0, now_ns
         self.replans += 1
 

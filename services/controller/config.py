@@ -3,9 +3,13 @@
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Any, ClassVar
+from typing import TYPE_CHECKING, Any, ClassVar
 
 from common.acoustics.plan import TRAPS_OF_MODEL, planned_trap, rest_height_prior_m
+from services.controller.carry import GovernorConfig, focal_null_radius_m
+
+if TYPE_CHECKING:
+    from common.rig import RigConfig
 
 STRATEGIES = ("paper", "intercept")
 # Operator's material choice → trap kind and drive, per the rig's force model
@@ -18,6 +22,9 @@ STRATEGIES = ("paper", "intercept")
 # held by a focus driven at a focal pressure of 53 kPa (params.pressure_pa, realised with
 # phases only; docs/acoustics.md §9.9), resting ~1-2.7 mm above it.
 TRAP_OF_MATERIAL = TRAPS_OF_MODEL["gorkov"]
+# Traps that hold the particle in a beam (a focus, a vortex's core) rather than in a cage: along
+# their axis the well is the focal depth (mm), sideways the focal spot (docs/acoustics.md §9)
+BEAM_KINDS = ("vortex", "focus")
 
 
 @dataclass(frozen=True)
@@ -58,6 +65,12 @@ class ControllerConfig:
         "move_replan_lag_m": (1e-6, 0.01),
         "move_replan_slowdown": (0.05, 1.0),
         "move_max_replans": (0, 100),
+        "move_lag_lateral_fraction": (0.01, 2.0),
+        "move_lag_axial_m": (1e-6, 0.01),
+        "move_raise_factor": (1.0, 4.0),
+        "move_raise_below": (0.0, 1.0),
+        "move_raise_every_s": (0.0, 10.0),
+        "move_min_speed_m_s": (1e-7, 0.1),
         "move_arrive_m": (1e-6, 0.005),
         "move_timeout_s": (0.1, 600.0),
         "move_stale_s": (0.01, 10.0),
@@ -162,6 +175,19 @@ class ControllerConfig:
     move_replan_lag_m: float = 4.0e-4
     move_replan_slowdown: float = 0.5
     move_max_replans: int = 3
+    # Speed governor for beam traps (services/controller/carry.py, Governor): after the design
+    # speed the carry's speed follows the measured lag; allowed lag sideways = this fraction of
+    # the focal spot's first-null radius λ z / D at the target's depth (0.6 × 0.58 mm = 0.35 mm
+    # at z = 45 mm; in the twin PDMS 700 µm is kept at a largest lag of 0.41 mm and lost at
+    # 0.6 mm, tools.holdmap --carry), along z move_lag_axial_m (PS 520 µm carried down the
+    # axis at 3.3 mm/s is kept with a 0.75 mm lag). False: the design speed throughout.
+    move_governor: bool = True
+    move_lag_lateral_fraction: float = 0.6
+    move_lag_axial_m: float = 6.0e-4
+    move_raise_factor: float = 1.4
+    move_raise_below: float = 0.7
+    move_raise_every_s: float = 0.25
+    move_min_speed_m_s: float = 1.0e-4
     move_arrive_m: float = 1.5e-4  # arrived: within this of the target and at rest → holding
     move_timeout_s: float = 30.0  # not arrived this long after the move began → holding there
     # The carrot stops while the latest stereo state is older than move_stale_s (it never runs
@@ -260,7 +286,7 @@ class ControllerConfig:
 
     def learn_max_step_for(self, kind: str) -> float:
         """The largest change of the learned offset per update for a trap kind (m)."""
-        return self.learn_max_step_beam_m if kind in ("vortex", "focus") else (
+        return self.learn_max_step_beam_m if kind in BEAM_KINDS else (
             self.learn_max_step_m)
 
     def rest_material(self, material: str) -> str | None:
@@ -282,6 +308,18 @@ class ControllerConfig:
             return self.move_stiffness_partial_wave_n_m
         return self.move_stiffness_focus_n_m if kind == "focus" else (
             self.move_stiffness_octahedron_n_m)
+
+    def governor_config(self, rig: RigConfig, depth_m: float) -> GovernorConfig:
+        """The carry governor's bounds for a beam trap whose target lies at ``depth_m`` above
+        the array (m): the allowed lateral lag from the focal spot there."""
+        a = rig.array
+        null = focal_null_radius_m(rig.wavelength_m, max(depth_m, a.pitch_m),
+                                   max(a.nx, a.ny) * a.pitch_m)
+        return GovernorConfig(
+            lateral_lag_m=self.move_lag_lateral_fraction * null,
+            axial_lag_m=self.move_lag_axial_m, raise_factor=self.move_raise_factor,
+            raise_below=self.move_raise_below, raise_every_s=self.move_raise_every_s,
+            min_speed_m_s=self.move_min_speed_m_s)
 
     def dependency_list(self) -> tuple[str, ...]:
         """``dependencies`` as a tuple of service names."""

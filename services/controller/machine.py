@@ -64,8 +64,20 @@ import numpy as np
 
 from common import messages as m
 from common.rig import RigConfig
-from services.controller.carry import Carrier, CarryConfig, Path, SpeedLimit, speed_limit_m_s
-from services.controller.config import STRATEGIES, TRAP_OF_MATERIAL, ControllerConfig
+from services.controller.carry import (
+    Carrier,
+    CarryConfig,
+    Governor,
+    Path,
+    SpeedLimit,
+    speed_limit_m_s,
+)
+from services.controller.config import (
+    BEAM_KINDS,
+    STRATEGIES,
+    TRAP_OF_MATERIAL,
+    ControllerConfig,
+)
 from services.controller.learning import Follow, learn_step, zone_offset
 from services.controller.strategy import (
     Latency,
@@ -179,6 +191,7 @@ class TrappingMachine:
         self.off_pending = 0
         self.last_state: m.ParticleState | None = None  # last stereo state while trapping
         self.carrier: Carrier | None = None  # the move in progress (state moving)
+        self.carry_seen: m.ParticleState | None = None  # the last state the governor read
         self.move_limit: SpeedLimit | None = None
         self.last_move: dict[str, Any] = {}  # how the last move ended (status)
         # where the particle should rest (m) and the learned rest offset: the trap centre is
@@ -261,7 +274,7 @@ class TrappingMachine:
             "target_m": c.target_m.tolist(), "path_m": c.path.points.tolist(),
             "speed_m_s": c.speed_m_s, "limited_by": lim.by if lim else "",
             "progress_m": c.s_cmd_m, "length_m": c.path.length_m, "replans": c.replans,
-            "max_off_path_m": c.max_off_path_m,
+            "max_off_path_m": c.max_off_path_m, **self._governor_details(c),
         }
 
     # -- helpers ------------------------------------------------------------------------
@@ -585,17 +598,27 @@ class TrappingMachine:
             latency.t_trans_p90_s, cap)
         if self.carrier is not None:
             self._end_move("re-targeted by operator", now_ns, kept=True)
+        governor = None
+        if self.cfg.move_governor and trap.kind in BEAM_KINDS:
+            governor = Governor(
+                self.cfg.governor_config(self.rig, float(cmd.position_m[2])),
+                max_speed_m_s=min(lim.step_m_s, lim.cap_m_s),
+                reference_m=trap.rest_point_m - start, raised_ns=now_ns)
         self.carrier = Carrier(path, lim.speed_m_s, CarryConfig(
             max_step_m=self.cfg.move_max_step_m, min_step_m=self.cfg.move_min_step_m,
             replan_lag_m=self.cfg.move_replan_lag_m, allowed_lag_m=self.cfg.move_allowed_lag_m,
             replan_slowdown=self.cfg.move_replan_slowdown,
             max_replans=self.cfg.move_max_replans, arrive_m=self.cfg.move_arrive_m),
-            started_ns=now_ns, t_cmd_ns=now_ns)
+            started_ns=now_ns, t_cmd_ns=now_ns, governor=governor)
         self.move_limit = lim
         self._go(MOVING, f"moving {_mm(path.length_m)} to {_mm(path.points[-1])} via "
                          f"{len(waypoints)} waypoints at {lim.speed_m_s * 1e3:.2f} mm/s "
                          f"(limited by {lim.by}: drag {lim.drag_m_s * 1e3:.2f}, step "
-                         f"{lim.step_m_s * 1e3:.2f}, cap {lim.cap_m_s * 1e3:.2f} mm/s)",
+                         f"{lim.step_m_s * 1e3:.2f}, cap {lim.cap_m_s * 1e3:.2f} mm/s"
+                 + (")" if governor is None else
+                    f"; then governed by the lag, allowed "
+                    f"{governor.cfg.lateral_lag_m * 1e3:.2f} mm sideways, "
+                    f"{governor.cfg.axial_lag_m * 1e3:.2f} mm along z)"),
                  now_ns, out)
         return out
 
@@ -606,17 +629,32 @@ class TrappingMachine:
         self.last_move = {
             "target_m": c.target_m.tolist(), "kept": kept, "why": why,
             "duration_s": (now_ns - c.started_ns) * 1e-9, "replans": c.replans,
-            "max_off_path_m": c.max_off_path_m,
+            "max_off_path_m": c.max_off_path_m, **self._governor_details(c),
         }
         self.carrier = None
+
+    @staticmethod
+    def _governor_details(c: Carrier) -> dict[str, Any]:
+        g = c.governor
+        if g is None:
+            return {}
+        return {"governor": {"final_speed_m_s": c.speed_m_s, "raises": g.raises,
+                             "cuts": g.cuts, "peak_lag_ratio": g.peak_ratio,
+                             "lag_ratio": g.ratio}}
 
     def _carry(self, st: m.ParticleState, now_ns: int, out: Output) -> None:
         """One step of the move in progress (on a stereo state or a tick)."""
         c = self.carrier
         trap = self._zone_trap()
-        if c is None or trap is None or not self._settled():
+        if c is None or trap is None:
             return
         p = np.asarray(st.position_m, float)
+        latency = Latency.of(self.estimate, self.rig)
+        if st is not self.carry_seen:  # each state once (ticks repeat the last one)
+            self.carry_seen = st
+            c.observe(trap.trap_id, trap.rest_point_m, p, latency.t_trans_p90_s, now_ns)
+        if not self._settled():
+            return
         speed = float(np.linalg.norm(st.velocity_m_s))
         if c.at_end():
             goal = c.target_m if self.target_m is None else self.target_m  # after any clamp
@@ -627,7 +665,6 @@ class TrappingMachine:
                                   f"{(now_ns - c.started_ns) * 1e-9:.2f} s, {c.replans} "
                                   "re-plans", now_ns, out)
             return
-        latency = Latency.of(self.estimate, self.rig)
         age_s = max(0.0, (now_ns - (st.t_ns or now_ns)) * 1e-9)
         if age_s > self.cfg.move_stale_s:
             return  # not seen lately: the carrot waits (closed loop)
@@ -644,6 +681,7 @@ class TrappingMachine:
             return
         if action == "place" and point is not None:
             self.current = self._place_rest(trap.kind, point, st.trace.stamped(STAGE), out)
+            c.placed_s_m[self.current.trap_id] = c.s_cmd_m
 
     # -- learning where the particle rests ---------------------------------------------------
     def _learn(self, st: m.ParticleState, now_ns: int, out: Output) -> None:
