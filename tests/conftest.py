@@ -45,3 +45,12 @@ def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item
     rank = {name: i for i, name in enumerate(RIG)}
     # stable sort: the rig group first (slowest module first), the rest in collection order
     items.sort(key=lambda it: rank.get(Path(str(it.fspath)).stem, len(RIG)))
+
+
+def pytest_configure(config: pytest.Config) -> None:
+    """Rest tables that services compute go to a cache dir of this run, not the user's
+    (``common.acoustics.rest.default_cache_file``; the services the tests start inherit it)."""
+    import os
+    import tempfile
+
+    os.environ.setdefault("ACOUSTRAP_CACHE_DIR", tempfile.mkdtemp(prefix="acoustrap-cache-"))

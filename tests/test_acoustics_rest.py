@@ -64,3 +64,43 @@ def test_hologram_builder_uses_and_validates_rest_material() -> None:
     with pytest.raises(CommandRefusedError, match="'rest_material' = 'gold'"):
         b.build(m.TrapCommand(trap_id=2, kind="octahedron", position_m=pos,
                               params={"rest_material": "gold"}))
+
+
+def test_a_computed_table_is_cached_and_read_back_without_computing(tmp_path, monkeypatch,
+                                                                     caplog) -> None:
+    """A rig no stored table fits (here: a measured amplitude of 47.68 Pa·m) computes its
+    table once; the next compensator on the same cache reads it; a corrupt cache is ignored
+    with a warning and rewritten; another amplitude does not match the cached entry."""
+    import common.acoustics.rest as rest
+
+    rig = replace(RIG, array=replace(RIG.array, source_pa_m=47.68))
+    geom = ArrayGeometry.from_rig(rig)
+    cache = tmp_path / "c" / "rest_tables.json"
+    first = RestCompensator(rig, geom, samples=3, tables_file=None, cache_file=cache)
+    seen: list[str] = []
+    first.prepare(("focus",), (PDMS,),
+                  progress=lambda what, i, n, s, computed: seen.append(f"{what} {computed}"))
+    assert seen == ["focus/PDMS full level True"]
+    depths, offsets = first.table("focus", PDMS)
+    assert cache.exists() and depths.size > 0
+
+    def no_compute(*a, **k):
+        raise AssertionError("computed although cached")
+
+    monkeypatch.setattr(rest, "find_equilibrium", no_compute)
+    again = RestCompensator(rig, geom, samples=3, tables_file=None, cache_file=cache)
+    d2, o2 = again.table("focus", PDMS)
+    np.testing.assert_array_equal(d2, depths)
+    np.testing.assert_array_equal(o2, offsets)
+    # another amplitude: another fingerprint, so the cached table does not fit
+    other = replace(rig, array=replace(rig.array, source_pa_m=40.0))
+    with pytest.raises(AssertionError, match="computed although cached"):
+        RestCompensator(other, ArrayGeometry.from_rig(other), samples=3, tables_file=None,
+                        cache_file=cache).table("focus", PDMS)
+    monkeypatch.undo()
+    cache.write_text("{not json", encoding="utf-8")
+    with caplog.at_level("WARNING"):
+        third = RestCompensator(rig, geom, samples=3, tables_file=None, cache_file=cache)
+    assert "unreadable" in caplog.text
+    third.table("focus", PDMS)
+    assert '"tables"' in cache.read_text(encoding="utf-8")  # rewritten whole

@@ -249,7 +249,11 @@ class System:
         bus = ["--set", f"bus.port={port}", "--set", f"bus.channel={CAN_CHANNEL}"]
         self._launch("fpga_emulator", *bus)
         self._launch("gateway", *bus)
-        self._launch("hologram", *[a for c in self.hologram_sets for a in ("--set", c)])
+        # the hologram service computes the rest tables no stored one fits before it is up
+        # (~10 s each under the partial-wave force, e.g. at a calibration's measured amplitude;
+        # kept in its cache for the next start)
+        self._launch("hologram", *[a for c in self.hologram_sets for a in ("--set", c)],
+                     timeout=600.0)
         self.restart_simulator(self.scenario, self.scenario_sets)
         cam_flags = [a for c in self.camera_sets for a in ("--set", c)]
         for cam in ("H", "V"):

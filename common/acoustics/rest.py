@@ -29,8 +29,12 @@ from __future__ import annotations
 
 import argparse
 import json
+import logging
+import os
 import sys
 import threading
+import time
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -53,6 +57,31 @@ ABOVE_M = {"gorkov": 0.0, "partial-wave": 20e-3}
 SAMPLES = {"gorkov": 7, "partial-wave": 13}
 DriveParams = dict[str, float] | None  # a table's drive parameters (module doc); None: full
 TABLES_FILE = Path(__file__).with_name("rest_tables.json")  # written by ``main`` below
+CACHE_ENV = "ACOUSTRAP_CACHE_DIR"  # where computed tables are kept between starts
+LOG = logging.getLogger(__name__)
+
+
+def default_cache_file() -> Path:
+    """Where a service keeps the tables it had to compute (a rig whose measured amplitude or
+    geometry no stored table fits): ``$ACOUSTRAP_CACHE_DIR/rest_tables.json``, else
+    ``$XDG_CACHE_HOME/acoustrap/…``, else ``~/.cache/acoustrap/…``. A partial-wave table costs
+    ~10 CPU-s, so a hologram service started with a calibration file would otherwise spend a
+    minute at every start."""
+    if os.environ.get(CACHE_ENV):
+        return Path(os.environ[CACHE_ENV]) / "rest_tables.json"
+    base = os.environ.get("XDG_CACHE_HOME") or str(Path.home() / ".cache")
+    return Path(base) / "acoustrap" / "rest_tables.json"
+
+
+def table_entry(force_model: str, kind: str, material: str, diameter_m: float,
+                fingerprint: dict[str, Any], params: DriveParams, depths_m: np.ndarray,
+                offsets_m: np.ndarray) -> dict[str, Any]:
+    """One table as the tables file and the cache store it."""
+    pkey = params_key(params)
+    return {"force_model": force_model, "kind": kind, "material": material,
+            "diameter_m": float(diameter_m), "rig": fingerprint,
+            **({"params": json.loads(pkey)} if pkey else {}),
+            "depth_m": np.asarray(depths_m).tolist(), "offset_m": np.asarray(offsets_m).tolist()}
 
 
 def rig_fingerprint(rig: RigConfig, samples: int, above_m: float) -> dict[str, Any]:
@@ -79,11 +108,15 @@ class RestCompensator:
         samples: int | None = None,
         force_model: str | None = None,
         tables_file: Path | None = TABLES_FILE,
+        cache_file: Path | None = None,
     ) -> None:
         """``force_model``: None takes the rig's ``array.force_model``; ``samples`` (depths per
         table): None takes the model's :data:`SAMPLES`. Tables are read from
-        ``tables_file`` (made by ``python -m common.acoustics.rest``) where one matches the
-        model, kind, material, diameter and :func:`rig_fingerprint`, computed otherwise."""
+        ``tables_file`` (made by ``python -m common.acoustics.rest``) and ``cache_file`` where
+        one matches the model, kind, material, diameter and :func:`rig_fingerprint`, computed
+        otherwise; a computed table is added to ``cache_file`` (None: kept in memory only).
+        A cache that cannot be read is ignored with a warning (it is recomputed, and rewritten
+        whole on the next store)."""
         self.rig = rig
         self.geom = geom
         self.force_model = rig.array.force_model if force_model is None else force_model
@@ -94,7 +127,15 @@ class RestCompensator:
         self.above_m = ABOVE_M[self.force_model]
         self._tables: dict[tuple[str, str, float, str], tuple[np.ndarray, np.ndarray]] = {}
         self._lock = threading.Lock()
+        self.fingerprint = json.loads(json.dumps(
+            rig_fingerprint(self.rig, self.samples, self.above_m)))
+        self.cache_file = cache_file
         self._stored = self._read(tables_file)
+        if cache_file is not None:
+            try:
+                self._stored.update(self._read(cache_file))
+            except (OSError, ValueError, KeyError, TypeError) as exc:
+                LOG.warning("rest-table cache %s unreadable, ignored: %s", cache_file, exc)
 
     def _read(self, path: Path | None
               ) -> dict[tuple[str, str, float, str], tuple[np.ndarray, ...]]:
@@ -102,7 +143,7 @@ class RestCompensator:
         if path is None or not path.exists():
             return {}
         doc = json.loads(path.read_text(encoding="utf-8"))
-        fp = json.loads(json.dumps(rig_fingerprint(self.rig, self.samples, self.above_m)))
+        fp = self.fingerprint
         out: dict[tuple[str, str, float, str], tuple[np.ndarray, ...]] = {}
         for t in doc.get("tables", []):
             if t["force_model"] == self.force_model and t["rig"] == fp:
@@ -155,17 +196,55 @@ class RestCompensator:
         result = (np.array(depths), np.array(offsets).reshape(-1, 3))
         with self._lock:
             self._tables[key] = result
+            if self.cache_file is not None:
+                self._store(table_entry(self.force_model, kind, material.name, diameter_m,
+                                        self.fingerprint, params, *result))
         return result
 
+    def _store(self, entry: dict[str, Any]) -> None:
+        """Add ``entry`` to the cache file (replacing the same table), written atomically; a
+        cache that cannot be written is logged and left (the table stays in memory)."""
+        path = self.cache_file
+        assert path is not None
+        same = ("force_model", "kind", "material", "diameter_m", "rig")
+        try:
+            doc: dict[str, Any] = {}
+            if path.exists():
+                try:
+                    doc = json.loads(path.read_text(encoding="utf-8"))
+                except ValueError:
+                    doc = {}
+                if not (isinstance(doc, dict) and isinstance(doc.get("tables", []), list)):
+                    doc = {}
+            kept = [t for t in doc.get("tables", []) if isinstance(t, dict) and not (
+                all(t.get(k) == entry[k] for k in same)
+                and params_key(t.get("params")) == params_key(entry.get("params")))]
+            path.parent.mkdir(parents=True, exist_ok=True)
+            tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+            tmp.write_text(json.dumps({"note": "rest-offset tables computed by a service "
+                                               "(common.acoustics.rest); safe to delete",
+                                       "tables": [*kept, entry]}) + "\n", encoding="utf-8")
+            os.replace(tmp, path)
+        except OSError as exc:
+            LOG.warning("rest-table cache %s not written: %s", path, exc)
+
     def prepare(self, kinds: tuple[str, ...], materials: tuple[Material, ...],
-                driven: tuple[tuple[str, Material, dict[str, float]], ...] = ()) -> None:
-        """Tabulate every (kind, material) pair at full level now, and each (kind, material,
-        params) of ``driven``."""
-        for kind in kinds:
-            for mat in materials:
-                self.table(kind, mat)
-        for kind, mat, prm in driven:
+                driven: tuple[tuple[str, Material, dict[str, float]], ...] = (),
+                progress: Callable[[str, int, int, float, bool], None] | None = None) -> None:
+        """Tabulate each (kind, material, params) of ``driven`` now (the planned traps, first),
+        then every (kind, material) pair at full level. ``progress(what, i, n, seconds,
+        computed)`` after each table (computed: not read from a file)."""
+        jobs: list[tuple[str, Material, DriveParams]] = [
+            *((k, mat, prm) for k, mat, prm in driven),
+            *((k, mat, None) for k in kinds for mat in materials)]
+        for i, (kind, mat, prm) in enumerate(jobs, 1):
+            key = (kind, mat.name, float(REFERENCE_DIAMETER_M), params_key(prm))
+            computed = key not in self._tables and key not in self._stored
+            t0 = time.monotonic()
             self.table(kind, mat, params=prm)
+            if progress is not None:
+                progress(f"{kind}/{mat.name} {params_key(prm) or 'full level'}", i, len(jobs),
+                         time.monotonic() - t0, computed)
 
     def offset(
         self, kind: str, material: Material, z_m: float, diameter_m: float = REFERENCE_DIAMETER_M,
@@ -258,10 +337,8 @@ def main(argv: list[str] | None = None) -> int:
         print(f"{comp.force_model} {kind} {name} {pkey or 'full level'}: held at "
               f"{depths.size}/{comp.samples} depths; offsets z "
               f"{np.round(offsets[:, 2] * 1e3, 2).tolist()} mm", flush=True)
-        new.append({"force_model": comp.force_model, "kind": kind, "material": name,
-                    "diameter_m": REFERENCE_DIAMETER_M, "rig": fp,
-                    **({"params": json.loads(pkey)} if pkey else {}),
-                    "depth_m": depths.tolist(), "offset_m": offsets.tolist()})
+        new.append(table_entry(comp.force_model, kind, name, REFERENCE_DIAMETER_M, fp, drive,
+                               depths, offsets))
     doc = {"note": "rest-offset tables: equilibrium under gravity − trap centre on the axis "
                    "through the workspace centre, per trap-centre depth; made by "
                    "python -m common.acoustics.rest (do not edit by hand)",

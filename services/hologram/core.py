@@ -31,6 +31,7 @@ from __future__ import annotations
 
 import time
 from dataclasses import replace
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -80,7 +81,8 @@ class HologramBuilder:
     """Builds :class:`messages.Hologram` from :class:`messages.TrapCommand` for one rig."""
 
     def __init__(self, rig: RigConfig, bits: int | None = None,
-                 source_pa_m: float | None = None) -> None:
+                 source_pa_m: float | None = None, rest_cache_file: Path | None = None
+                 ) -> None:
         if source_pa_m is not None:  # the measured amplitude: rest tables made for it (a stored
             # table is keyed by the rig's array.source_pa_m, so the rig carries it too)
             rig = replace(rig, array=replace(rig.array, source_pa_m=float(source_pa_m)))
@@ -90,7 +92,7 @@ class HologramBuilder:
         if not 1 <= self.bits <= 16:
             raise ValueError(f"bits = {bits!r}: must lie in [1, 16]")
         self.last_synth_s = 0.0
-        self.rest = RestCompensator(rig, self.geom)
+        self.rest = RestCompensator(rig, self.geom, cache_file=rest_cache_file)
         self.last_centre_m: np.ndarray | None = None
 
     def check(self, cmd: m.TrapCommand) -> dict[str, Any]:
