@@ -86,12 +86,13 @@ def move(mc: TrappingMachine, target, t_ns: int, **kw) -> m.ControllerState | st
 
 def run_move(mc: TrappingMachine, start: np.ndarray, tid: int, tau_s: float = 0.03,
              lag_extra: float = 1.0, t_trans_s: float = 0.09, frames: int = 200,
-             applied_log: list[np.ndarray] | None = None
+             applied_log: list[np.ndarray] | None = None, rest_error_m=(0.0, 0.0, 0.0)
              ) -> tuple[list[np.ndarray], list[m.TrapCommand]]:
     """Simulate: the particle relaxes toward the applied trap with time constant tau_s (× a
     factor ``lag_extra`` on the step it makes), each trap applied t_trans_s after it was sent;
     the machine sees the particle every frame and ticks every 20 ms (``applied_log`` gets the
-    applied trap's position at every tick)."""
+    applied trap's position at every tick). The particle rests ``rest_error_m`` from where the
+    trap was commanded (a rest table made for another size)."""
     p = np.array(start, float)
     applied = None
     pending: list[tuple[int, m.TrapCommand]] = []
@@ -109,7 +110,8 @@ def run_move(mc: TrappingMachine, start: np.ndarray, tid: int, tau_s: float = 0.
                 applied = cmd
                 pending.remove((due, cmd))
         if applied is not None:
-            p = p + (applied.position_m - p) * (1 - math.exp(-dt / tau_s)) / lag_extra
+            rest = applied.position_m + np.asarray(rest_error_m, float)
+            p = p + (rest - p) * (1 - math.exp(-dt / tau_s)) / lag_extra
         path.append(p.copy())
         if applied_log is not None:
             applied_log.append(start if applied is None else applied.position_m)
@@ -368,3 +370,26 @@ def test_the_governor_slows_a_sluggish_particle_to_the_allowed_lag():
     path2, _ = run_move(mc2, start, tid2, tau_s=0.4, frames=400, applied_log=log2)
     lag2 = np.array(log2)[:, 1] - np.array(path2[1:])[:, 1]
     assert lag2[100:].max() > 1.5 * lag[100:].max()
+
+
+@pytest.mark.parametrize("material", ["positive", "negative"])
+def test_a_particle_resting_off_its_trap_is_carried_onto_the_path_and_the_target(material):
+    """PDMS 700 µm rests ~0.7 mm below where the 500-µm rest table aims (partial-wave twin):
+    without the correction each step (and each re-plan from the particle) sank it by that much
+    and the move gave up 0.45 mm off the path (0/10 in the loop). The rest error found at the
+    start joins the rest offset: the particle stays on the path and rests on the target."""
+    eps = np.array([0.0, 0.0, -0.7e-3])
+    mc, cmd, tid = held_machine(material)
+    start = cmd.position_m + eps
+    hold_sequence(mc, tid, 2, start)  # seen resting ε below the trap's aim
+    tid += 2
+    target = start + np.array([0.0, 0.008, 0.0])
+    st = move(mc, target, now(tid))
+    assert "rest [0.000, 0.000, -0.700] mm from the trap's aim" in st.reason
+    path, traps = run_move(mc, start, tid, tau_s=0.03, frames=300, rest_error_m=eps)
+    assert mc.state == HOLDING and "arrived" in mc.reason, mc.reason
+    assert mc.last_move["replans"] == 0
+    off = [Path(np.array([start, target])).project(q)[1] for q in path]
+    assert max(off) < 5e-5
+    assert np.linalg.norm(path[-1] - target) <= mc.cfg.move_arrive_m  # arrived on it
+    np.testing.assert_allclose(traps[-1].position_m, target - eps)  # aimed ε short

@@ -115,6 +115,9 @@ class TrialRecord:
     path_error_rms_m: float | None = None
     path_error_max_m: float | None = None
     move_final_deviation_m: float | None = None  # rest point after the move vs the target
+    # the controller's account of the move (status last_move): speed governor's final speed,
+    # raises, cuts, largest lag ratio (beam traps), re-plans
+    move_controller: dict[str, Any] | None = None
     # where the controller meant the particle to rest (ControllerState.target_m while held):
     # the deviation is measured against it when it differs from the trap's centre (the
     # controller learned the rest offset), as against the commanded trap point otherwise
@@ -445,7 +448,12 @@ def run_move(system: System, target_m: np.ndarray, move_hold_s: float, timeout_s
     if final_dev is None or final_dev > zone_m:
         kept = False
     err = path_errors_m(during, start, target_m) if len(during) else np.zeros(0)
+    try:
+        account = system.rig.status("controller", timeout=2.0).details.get("last_move") or None
+    except Exception:  # the figures above stand without it
+        account = None
     return {
+        "move_controller": account,
         "move_target_m": np.asarray(target_m, float).tolist(),
         "move_distance_m": float(np.linalg.norm(np.asarray(target_m) - start)),
         "move_kept": kept, "move_outcome": outcome,

@@ -28,24 +28,24 @@ until it catches up. When the particle is off the path by more than ``replan_lag
 lagged sideways, or was pushed), the path is re-planned from where it is to the remaining
 waypoints at ``replan_slowdown`` × the speed, at most ``max_replans`` times.
 
-**Speed governor** (``Governor``; beam traps: vortex and focus). The design stiffness is a
-guess for a particle the controller has not met (the partial-wave traps are driven below full
-level and their stiffness depends on the particle's size and material, which the operator does
-not give). So the carry starts at the design speed and then *measures* how far the particle
-trails the applied trap: the drag lag of a particle following a trap moving at v is v τ, τ =
-β/K its relaxation time, so the lag says whether the trap keeps it. The lag vector e = (the
-applied trap's rest point − the particle) − (the same at the start: the rest table's error is
-not lag) is weighed against an ellipsoid of allowed lag, δ_lat sideways and δ_ax along z:
-r = |(e_x, e_y)| / δ_lat ⊕ e_z / δ_ax, with half a trap step added along the path (the step's
-own share of the mean lag; the particle's largest distance from the trap is about v τ + one
-step). r is smoothed over states; above 1 the speed drops at once by 1/r (at least × 0.6),
-below ``raise_below`` it rises by ``raise_factor`` at most once per ``raise_every_s`` (a
-little longer than the lag's response, τ + t_dip + t_trans ≈ 0.2 s), never above the step
-limit or the cap. δ_lat is a fraction of the beam's focal spot: the first null of a square
-aperture D at depth z is λ z / D from the axis (Goodman, *Introduction to Fourier Optics*,
-§4.4: the sinc of the aperture's transform), and the restoring force of a focus or a vortex's
-core wall peaks inside it; along z a beam trap's well is the focal depth, several mm, so δ_ax
-is a length of its own. (The octahedron, a cage λ/2 across, keeps its design speed.)
+**Speed governor** (``Governor``; beam traps: vortex and focus). The design stiffness is a guess
+for a particle the controller has not met (the partial-wave traps are driven below full level
+and their stiffness depends on the particle's size and material, which the operator does not
+give). So the carry starts at the design speed and then *measures* how far the particle trails
+the applied trap: the drag lag of a particle following a trap moving at v is v τ, τ = β/K its
+relaxation time, so the lag says whether the trap keeps it. The lag vector e = (the applied
+trap's rest point − the particle; the rest table's error found at the start is already in the
+carry's rest offset, so it is not counted as lag) is weighed against an ellipsoid of allowed
+lag, δ_lat sideways and δ_ax along z: r = |(e_x, e_y)| / δ_lat ⊕ e_z / δ_ax, with half a trap
+step added along the path (the step's own share of the mean lag; the particle's largest distance
+from the trap is about v τ + one step). r is smoothed over states; above 1 the speed drops at
+once by 1/r (at least × 0.6), below ``raise_below`` it rises by ``raise_factor`` at most once
+per ``raise_every_s`` (a little longer than the lag's response, τ + t_dip + t_trans ≈ 0.2 s),
+never above the step limit or the cap. δ_lat is a fraction of the beam's focal spot: the first
+null of a square aperture D at depth z is λ z / D from the axis (Goodman, *Introduction to
+Fourier Optics*, §4.4: the sinc of the aperture's transform), and the restoring force of a focus
+or a vortex's core wall peaks inside it; along z a beam trap's well is the focal depth, several
+mm, so δ_ax is a length of its own. (The octahedron, a cage λ/2 across, keeps its design speed.)
 """
 
 from __future__ import annotations

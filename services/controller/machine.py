@@ -598,12 +598,19 @@ class TrappingMachine:
             latency.t_trans_p90_s, cap)
         if self.carrier is not None:
             self._end_move("re-targeted by operator", now_ns, kept=True)
+        # The particle rests ε from where this trap was meant to rest it (the hologram's rest
+        # table is made on the axis for one size: PDMS 700 µm rests ~0.7 mm below where the
+        # 500-µm table puts it): every carry step would add ε to the path's start, and a
+        # re-plan from the particle would repeat it. So ε joins the rest offset: each step's
+        # trap is aimed ε short, and the particle rests on the path.
+        eps = start - trap.rest_point_m
+        self.rest_offset = self.rest_offset + eps
         governor = None
         if self.cfg.move_governor and trap.kind in BEAM_KINDS:
             governor = Governor(
                 self.cfg.governor_config(self.rig, float(cmd.position_m[2])),
                 max_speed_m_s=min(lim.step_m_s, lim.cap_m_s),
-                reference_m=trap.rest_point_m - start, raised_ns=now_ns)
+                reference_m=np.zeros(3), raised_ns=now_ns)
         self.carrier = Carrier(path, lim.speed_m_s, CarryConfig(
             max_step_m=self.cfg.move_max_step_m, min_step_m=self.cfg.move_min_step_m,
             replan_lag_m=self.cfg.move_replan_lag_m, allowed_lag_m=self.cfg.move_allowed_lag_m,
@@ -612,7 +619,8 @@ class TrappingMachine:
             started_ns=now_ns, t_cmd_ns=now_ns, governor=governor)
         self.move_limit = lim
         self._go(MOVING, f"moving {_mm(path.length_m)} to {_mm(path.points[-1])} via "
-                         f"{len(waypoints)} waypoints at {lim.speed_m_s * 1e3:.2f} mm/s "
+                         f"{len(waypoints)} waypoints (rest {_mm(eps)} from the trap's "
+                         f"aim, corrected) at {lim.speed_m_s * 1e3:.2f} mm/s "
                          f"(limited by {lim.by}: drag {lim.drag_m_s * 1e3:.2f}, step "
                          f"{lim.step_m_s * 1e3:.2f}, cap {lim.cap_m_s * 1e3:.2f} mm/s"
                  + (")" if governor is None else
