@@ -16,6 +16,7 @@ from services.controller.carry import (
     drag_n,
     speed_limit_m_s,
 )
+from services.controller.config import ControllerConfig
 from services.controller.machine import HOLDING, LOST, MOVING, TrappingMachine
 from tests.test_controller_machine import (
     CENTRE,
@@ -92,7 +93,8 @@ def run_move(mc: TrappingMachine, start: np.ndarray, tid: int, tau_s: float = 0.
     factor ``lag_extra`` on the step it makes), each trap applied t_trans_s after it was sent;
     the machine sees the particle every frame and ticks every 20 ms (``applied_log`` gets the
     applied trap's position at every tick). The particle rests ``rest_error_m`` from where the
-    trap was commanded (a rest table made for another size)."""
+    trap was commanded (a rest table made for another size; a function of the trap's position:
+    a table made on the axis)."""
     p = np.array(start, float)
     applied = None
     pending: list[tuple[int, m.TrapCommand]] = []
@@ -110,7 +112,8 @@ def run_move(mc: TrappingMachine, start: np.ndarray, tid: int, tau_s: float = 0.
                 applied = cmd
                 pending.remove((due, cmd))
         if applied is not None:
-            rest = applied.position_m + np.asarray(rest_error_m, float)
+            err = rest_error_m(applied.position_m) if callable(rest_error_m) else rest_error_m
+            rest = applied.position_m + np.asarray(err, float)
             p = p + (rest - p) * (1 - math.exp(-dt / tau_s)) / lag_extra
         path.append(p.copy())
         if applied_log is not None:
@@ -220,7 +223,8 @@ def test_waypoints_and_the_operator_speed():
     _path, traps = run_move(mc, start, tid)
     assert mc.state == HOLDING
     route = Path(np.array([start, via, target]))
-    assert max(route.project(t.position_m)[1] for t in traps) < 1e-9
+    # on the route, to the cross-track correction's re-aim where the particle cuts the corner
+    assert max(route.project(t.position_m)[1] for t in traps) < 1e-6
     assert mc.last_move["duration_s"] >= 0.004 / 0.001
 
 
@@ -283,12 +287,11 @@ def test_the_focal_null_is_lambda_z_over_d():
     with pytest.raises(ValueError, match="depth_m = 0"):
         focal_null_radius_m(lam, 0, 0.05)
     g = mc_cfg_governor(0.045)
-    assert g.lateral_lag_m == pytest.approx(0.6 * lam * 0.045 / (RIG.array.nx * RIG.array.pitch_m))
+    frac = ControllerConfig().move_lag_lateral_fraction
+    assert g.lateral_lag_m == pytest.approx(frac * lam * 0.045 / (RIG.array.nx * RIG.array.pitch_m))
 
 
 def mc_cfg_governor(depth_m: float):
-    from services.controller.config import ControllerConfig
-
     return ControllerConfig().governor_config(RIG, depth_m)
 
 
@@ -342,8 +345,8 @@ def test_the_governor_raises_a_stiffly_held_carry_to_the_step_limit():
 
 def test_the_governor_slows_a_sluggish_particle_to_the_allowed_lag():
     """A particle with τ = 0.4 s (the drag over a stiffness ~20 × lower than the design's) at
-    the step-limited 3.3 mm/s would trail its trap by v τ ≈ 1.3 mm, four times the allowed
-    0.31 mm (0.6 λ z / D at z = 40 mm): the governor slows the carry until v τ + step/2 ≈ the
+    the step-limited 3.3 mm/s would trail its trap by v τ ≈ 1.3 mm, five times the allowed
+    0.26 mm (0.5 λ z / D at z = 40 mm): the governor slows the carry until v τ + step/2 ≈ the
     allowed lag, and the particle arrives."""
     mc, cmd, tid = held_machine("negative")
     start = cmd.position_m
@@ -393,3 +396,27 @@ def test_a_particle_resting_off_its_trap_is_carried_onto_the_path_and_the_target
     assert max(off) < 5e-5
     assert np.linalg.norm(path[-1] - target) <= mc.cfg.move_arrive_m  # arrived on it
     np.testing.assert_allclose(traps[-1].position_m, target - eps)  # aimed ε short
+
+
+def test_a_rest_error_that_changes_along_the_path_is_tracked_and_the_target_reached():
+    """Off the axis PDMS 700 µm rests up to 0.4 mm from where the on-axis table aims, on the
+    axis 0.7 mm below: carried from r = 8 mm to the axis its rest error changes by 0.4 mm.
+    Without the cross-track correction and the re-aim at the end the particle ended 0.36-0.43
+    mm from the target (never "arrived": 0.15 mm) and the path error was ~0.4 mm RMS in the
+    loop; with them it stays within 0.1 mm of the path and arrives."""
+    y0 = float(CENTRE[1]) - 0.008
+
+    def rest_error(trap_m: np.ndarray) -> np.ndarray:  # −0.7 mm at the start, −1.1 at the end
+        return np.array([0.0, 0.0, -0.3e-3 - 0.05 * (float(trap_m[1]) - y0)])
+
+    mc, cmd, tid = held_machine("negative")
+    start = cmd.position_m + rest_error(cmd.position_m)
+    hold_sequence(mc, tid, 2, start)
+    tid += 2
+    target = start + np.array([0.0, 0.008, 0.0])
+    move(mc, target, now(tid))
+    path, _ = run_move(mc, start, tid, tau_s=0.05, frames=400, rest_error_m=rest_error)
+    assert mc.state == HOLDING and "arrived" in mc.reason, mc.reason
+    off = [Path(np.array([start, target])).project(q)[1] for q in path]
+    assert max(off) < 1.0e-4
+    assert np.linalg.norm(path[-1] - target) <= mc.cfg.move_arrive_m

@@ -264,6 +264,7 @@ class Carrier:
     max_off_path_m: float = 0.0
     governor: Governor | None = None  # beam traps: the speed follows the measured lag
     placed_s_m: dict[int, float] = field(default_factory=dict)  # trap id → its arc length
+    end_fixes: int = 0  # re-aims at the target after the carrot reached it
 
     def observe(self, trap_id: int, rest_point_m: np.ndarray, particle_m: np.ndarray,
                 update_period_s: float, now_ns: int) -> None:

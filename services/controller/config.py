@@ -71,6 +71,9 @@ class ControllerConfig:
         "move_raise_below": (0.0, 1.0),
         "move_raise_every_s": (0.0, 10.0),
         "move_min_speed_m_s": (1e-7, 0.1),
+        "move_track_gain": (0.0, 1.0),
+        "move_track_max_step_m": (0.0, 0.005),
+        "move_end_fixes": (0, 100),
         "move_arrive_m": (1e-6, 0.005),
         "move_timeout_s": (0.1, 600.0),
         "move_stale_s": (0.01, 10.0),
@@ -177,17 +180,28 @@ class ControllerConfig:
     move_max_replans: int = 3
     # Speed governor for beam traps (services/controller/carry.py, Governor): after the design
     # speed the carry's speed follows the measured lag; allowed lag sideways = this fraction of
-    # the focal spot's first-null radius λ z / D at the target's depth (0.6 × 0.58 mm = 0.35 mm
+    # the focal spot's first-null radius λ z / D at the target's depth (0.5 × 0.58 mm = 0.29 mm
     # at z = 45 mm; in the twin PDMS 700 µm is kept at a largest lag of 0.41 mm and lost at
-    # 0.6 mm, tools.holdmap --carry), along z move_lag_axial_m (PS 520 µm carried down the
-    # axis at 3.3 mm/s is kept with a 0.75 mm lag). False: the design speed throughout.
+    # 0.6 mm, tools.holdmap --carry; in the loop 0.6 × lost 3 carries of 10 at ratio 1.4),
+    # along z move_lag_axial_m (PS 520 µm carried down the axis at 3.3 mm/s is kept with a
+    # 0.75 mm lag). Raises: × move_raise_factor while the lag < move_raise_below × the allowed,
+    # at most every move_raise_every_s (the lag shows a change after t_trans + τ + a frame ≈
+    # 0.25 s; × 1.4 every 0.25 s overshot to 1.3-2.1 × the allowed). False: the design speed.
     move_governor: bool = True
-    move_lag_lateral_fraction: float = 0.6
+    move_lag_lateral_fraction: float = 0.5
     move_lag_axial_m: float = 6.0e-4
-    move_raise_factor: float = 1.4
-    move_raise_below: float = 0.7
-    move_raise_every_s: float = 0.25
+    move_raise_factor: float = 1.25
+    move_raise_below: float = 0.6
+    move_raise_every_s: float = 0.3
     move_min_speed_m_s: float = 1.0e-4
+    # The rest error changes along a path (off the axis a particle rests 0.1-0.5 mm from where
+    # the on-axis table aims): per state this fraction of the particle's offset across the path
+    # (at most move_track_max_step_m) is added to the rest offset the next steps are aimed
+    # with; at the end, at rest beside the target, it is re-aimed by what is left (at most
+    # move_end_fixes times, each after the trap has settled learn_settle_s).
+    move_track_gain: float = 0.2
+    move_track_max_step_m: float = 5.0e-5
+    move_end_fixes: int = 5
     move_arrive_m: float = 1.5e-4  # arrived: within this of the target and at rest → holding
     move_timeout_s: float = 30.0  # not arrived this long after the move began → holding there
     # The carrot stops while the latest stereo state is older than move_stale_s (it never runs

@@ -661,17 +661,28 @@ class TrappingMachine:
         if st is not self.carry_seen:  # each state once (ticks repeat the last one)
             self.carry_seen = st
             c.observe(trap.trap_id, trap.rest_point_m, p, latency.t_trans_p90_s, now_ns)
+            self._track(c, trap, p)
         if not self._settled():
             return
         speed = float(np.linalg.norm(st.velocity_m_s))
         if c.at_end():
             goal = c.target_m if self.target_m is None else self.target_m  # after any clamp
             dist = float(np.linalg.norm(p - goal))
-            if dist <= self.cfg.move_arrive_m and speed < self.cfg.rest_speed_m_s:
+            at_rest = speed < self.cfg.rest_speed_m_s
+            if dist <= self.cfg.move_arrive_m and at_rest:
                 self._go(HOLDING, f"arrived: {_mm(dist)} from the target "
                                   f"{_mm(goal)} after "
                                   f"{(now_ns - c.started_ns) * 1e-9:.2f} s, {c.replans} "
-                                  "re-plans", now_ns, out)
+                                  f"re-plans, {c.end_fixes} end corrections", now_ns, out)
+            elif (at_rest and now_ns >= self.learn_ready_ns
+                  and c.end_fixes < self.cfg.move_end_fixes):
+                # at rest beside the target: the rest error here is not the start's (a rest
+                # table made on the axis); aim again by what is left
+                self.rest_offset = self.rest_offset + (p - trap.rest_point_m)
+                c.end_fixes += 1
+                self.current = self._place_rest(trap.kind, c.target_m, st.trace.stamped(STAGE),
+                                                out)
+                c.placed_s_m[self.current.trap_id] = c.path.length_m
             return
         age_s = max(0.0, (now_ns - (st.t_ns or now_ns)) * 1e-9)
         if age_s > self.cfg.move_stale_s:
@@ -690,6 +701,22 @@ class TrappingMachine:
         if action == "place" and point is not None:
             self.current = self._place_rest(trap.kind, point, st.trace.stamped(STAGE), out)
             c.placed_s_m[self.current.trap_id] = c.s_cmd_m
+
+    def _track(self, c: Carrier, trap: PlacedTrap, p: np.ndarray) -> None:
+        """Cross-track correction while carried: the particle's offset from the path (along
+        it the particle trails by the drag lag, the governor's business) is the rest error
+        changing along the path (an off-axis rest differs from the table's on-axis one by
+        0.1-0.5 mm); a fraction of it per state joins the rest offset that the next steps are
+        aimed with. Its effect shows after t_trans + τ ≈ 3 states, so gain × 3 < 1."""
+        if trap.trap_id not in c.placed_s_m or c.at_end():
+            return
+        s_p, _ = c.path.project(p)
+        across = p - c.path.at(s_p)  # from the nearest point of the path (a corner: its vertex)
+        corr = self.cfg.move_track_gain * across
+        n = float(np.linalg.norm(corr))
+        if n > self.cfg.move_track_max_step_m:
+            corr *= self.cfg.move_track_max_step_m / n
+        self.rest_offset = self.rest_offset + corr
 
     # -- learning where the particle rests ---------------------------------------------------
     def _learn(self, st: m.ParticleState, now_ns: int, out: Output) -> None:
