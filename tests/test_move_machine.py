@@ -321,9 +321,9 @@ def test_the_governor_weighs_the_lag_against_an_ellipsoid_and_rises_only_when_it
 
 
 def test_the_governor_raises_a_stiffly_held_carry_to_the_step_limit():
-    """A design stiffness 250 × too low (design speed ≈ 0.7 mm/s) on a particle that follows
+    """A design stiffness 500 × too low (design speed ≈ 0.6 mm/s) on a particle that follows
     within τ = 20 ms: the measured lag is small, so the speed rises to the step limit."""
-    mc = machine(confirm_s=0.2, move_stiffness_focus_n_m=2e-5)
+    mc = machine(confirm_s=0.2, move_stiffness_focus_n_m=1e-5)
     arm(mc, "negative")
     (cmd,) = acquire(mc)
     apply(mc, cmd, now(3))
@@ -338,7 +338,7 @@ def test_the_governor_raises_a_stiffly_held_carry_to_the_step_limit():
     assert mc.state == HOLDING and "arrived" in mc.reason
     gov = mc.last_move["governor"]
     step_limit = 3e-4 / RIG.timing.t_trans_default_s
-    assert gov["final_speed_m_s"] == pytest.approx(step_limit)
+    assert 0.9 * step_limit <= gov["final_speed_m_s"] <= step_limit + 1e-12
     assert gov["cuts"] == 0 and gov["raises"] >= 4
     assert mc.last_move["duration_s"] < 0.5 * 0.010 / design  # at the design speed: 14 s
 

@@ -590,9 +590,12 @@ class TrappingMachine:
         start = np.asarray(st.position_m, float)
         path = Path(np.vstack([start, waypoints, np.asarray(cmd.position_m, float)]))
         latency = Latency.of(self.estimate, self.rig)
+        governed = self.cfg.move_governor and trap.kind in BEAM_KINDS
+        gcfg = self.cfg.governor_config(self.rig, float(cmd.position_m[2]))
         lim = speed_limit_m_s(
             self.cfg.move_stiffness_n_m(trap.kind, self.rig.array.force_model),
-            self.cfg.move_allowed_lag_m,
+            # a governed carry starts at the lag it will be held to (the softer, lateral one)
+            gcfg.lateral_lag_m if governed else self.cfg.move_allowed_lag_m,
             self.cfg.move_design_diameter_m, self.rig.medium.density_kg_m3,
             self.rig.medium.viscosity_pa_s, self.cfg.move_max_step_m,
             latency.t_trans_p90_s, cap)
@@ -606,10 +609,9 @@ class TrappingMachine:
         eps = start - trap.rest_point_m
         self.rest_offset = self.rest_offset + eps
         governor = None
-        if self.cfg.move_governor and trap.kind in BEAM_KINDS:
+        if governed:
             governor = Governor(
-                self.cfg.governor_config(self.rig, float(cmd.position_m[2])),
-                max_speed_m_s=min(lim.step_m_s, lim.cap_m_s),
+                gcfg, max_speed_m_s=min(lim.step_m_s, lim.cap_m_s),
                 reference_m=np.zeros(3), raised_ns=now_ns)
         self.carrier = Carrier(path, lim.speed_m_s, CarryConfig(
             max_step_m=self.cfg.move_max_step_m, min_step_m=self.cfg.move_min_step_m,
