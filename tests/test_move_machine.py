@@ -304,20 +304,19 @@ def test_the_governor_weighs_the_lag_against_an_ellipsoid_and_rises_only_when_it
     assert g.lag_ratio(np.array([0, 0, -6e-4])) == pytest.approx(1.0)
     assert g.lag_ratio(np.array([1.8e-4, 2.4e-4, 0])) == pytest.approx(1.0)
     z = np.zeros(3)
-    down = np.array([0.0, 0.0, -1.0])
     # small lag: one raise per raise_every_s, never above the ceiling
-    v = g.update(1e-3, z, z, down, 0.0, now_ns=T0 + 3 * 10**8)
+    v = g.update(1e-3, z, z, now_ns=T0 + 3 * 10**8)
     assert v == pytest.approx(1.4e-3)
-    assert g.update(v, z, z, down, 0.0, now_ns=T0 + 4 * 10**8) == v  # too soon
+    assert g.update(v, z, z, now_ns=T0 + 4 * 10**8) == v  # too soon
     v = 2.9e-3
-    assert g.update(v, z, z, down, 0.0, now_ns=T0 + 6 * 10**8) == pytest.approx(3e-3)
+    assert g.update(v, z, z, now_ns=T0 + 6 * 10**8) == pytest.approx(3e-3)
     # the particle 0.9 mm above its trap's rest point while going down: cut at once, by 1/r
     g2 = Governor(GovernorConfig(3e-4, 6e-4, smoothing=1.0), 3e-3, np.zeros(3))
-    v = g2.update(3e-3, np.array([0, 0, 0.0]), np.array([0, 0, 0.9e-3]), down, 0.0, T0)
+    v = g2.update(3e-3, np.array([0, 0, 0.0]), np.array([0, 0, 0.9e-3]), T0)
     assert v == pytest.approx(3e-3 / 1.5) and g2.cuts == 1
     # the rest-table error at the start is not lag
     g3 = Governor(GovernorConfig(3e-4, 6e-4, smoothing=1.0), 3e-3, np.array([0, 0, 1e-3]))
-    assert g3.update(1e-3, np.array([0, 0, 1e-3]), z, down, 0.0, T0 + 10**9) > 1e-3
+    assert g3.update(1e-3, np.array([0, 0, 1e-3]), z, T0 + 10**9) > 1e-3
 
 
 def test_the_governor_raises_a_stiffly_held_carry_to_the_step_limit():
@@ -420,3 +419,22 @@ def test_a_rest_error_that_changes_along_the_path_is_tracked_and_the_target_reac
     off = [Path(np.array([start, target])).project(q)[1] for q in path]
     assert max(off) < 1.0e-4
     assert np.linalg.norm(path[-1] - target) <= mc.cfg.move_arrive_m
+
+
+def test_a_lag_that_persists_at_the_floor_speed_is_taken_as_a_rest_error():
+    """A particle resting 0.4 mm ahead of its aim along the path: cut to the floor the 'lag'
+    does not shrink (v τ ≈ 0 there), so after rebase_after states it becomes the lag's zero
+    and the speed may rise again (without, the carry crept at the floor until its timeout)."""
+    from services.controller.carry import Governor, GovernorConfig
+
+    g = Governor(GovernorConfig(2e-4, 6e-4, min_speed_m_s=2e-4, rebase_after=10,
+                                raise_every_s=0.0), 3e-3, np.zeros(3))
+    aim, seen = np.zeros(3), np.array([4e-4, 0.0, 0.0])
+    v = 3e-3
+    for k in range(40):
+        v = g.update(v, aim, seen, T0 + k * FRAME_NS)
+        if g.rebases:
+            break
+    assert g.rebases == 1 and v == pytest.approx(2e-4)
+    np.testing.assert_allclose(g.reference_m, aim - seen)
+    assert g.update(v, aim, seen, T0 + 50 * FRAME_NS) > v  # zero lag now: it rises

@@ -1,7 +1,7 @@
 """Carrying a held particle on the whole process set (router, CAN server, FPGA emulator,
 gateway, hologram, simulator, cameras, locator, timing, controller), driven by the trial
 runner's code: a held PDMS 700 µm particle (focus) is carried ~10 mm sideways and a held PS
-520 µm particle (octahedron) ~10 mm down the axis; truth from the simulator's SimTruth key.
+520 µm particle (vortex) ~10 mm down the axis; truth from the simulator's SimTruth key.
 
 A drop that is not trapped is dropped again (at most three per particle; trapping itself is
 tested in test_end_to_end). The carry of the first held particle must keep it: arrived,
@@ -45,13 +45,15 @@ def carry(system: System, scenario: str, target_m: np.ndarray, first_seed: int) 
     assert r.move_final_deviation_m is not None and r.move_final_deviation_m < 5e-4
     status = system.rig.status("controller")
     assert status.details["last_move"]["kept"] is True
+    gov = status.details["last_move"]["governor"]
+    assert gov["raises"] >= 1, gov  # the design speed is a lower guess: the lag allowed more
 
 
 def test_held_particles_are_carried_to_the_target() -> None:
-    # Gor'kov-specific: the controller's carrying speed limit is designed on the Gor'kov traps'
-    # stiffness (move_stiffness_*); under the partial-wave default the planned traps are
-    # 5-250× softer and carry at the slower speed of ControllerConfig.move_stiffness_n_m
-    with RigProcesses(rig_name=RIG, rig_set=["array.force_model=gorkov"]) as rig:
+    # the rig's default force (partial-wave): PS in the vortex, PDMS in the 53-kPa focus, both
+    # beam traps, so the carry's speed follows the measured lag (the speed governor) and the
+    # rest error found at the start and along the path is corrected
+    with RigProcesses(rig_name=RIG) as rig:
         system = System(rig, SCENARIOS / "move_ps520.toml", [])
         try:
             system.start()

@@ -41,11 +41,14 @@ step added along the path (the step's own share of the mean lag; the particle's 
 from the trap is about v τ + one step). r is smoothed over states; above 1 the speed drops at
 once by 1/r (at least × 0.6), below ``raise_below`` it rises by ``raise_factor`` at most once
 per ``raise_every_s`` (a little longer than the lag's response, τ + t_dip + t_trans ≈ 0.2 s),
-never above the step limit or the cap. δ_lat is a fraction of the beam's focal spot: the first
-null of a square aperture D at depth z is λ z / D from the axis (Goodman, *Introduction to
-Fourier Optics*, §4.4: the sinc of the aperture's transform), and the restoring force of a focus
-or a vortex's core wall peaks inside it; along z a beam trap's well is the focal depth, several
-mm, so δ_ax is a length of its own. (The octahedron, a cage λ/2 across, keeps its design speed.)
+never above the step limit or the cap. A lag that stays too large while the speed sits at its
+floor is not drag (v τ ≈ 0 there) but where the particle rests along the path, ahead of or
+behind the aim: after ``rebase_after`` such states it becomes the lag's zero. δ_lat is a
+fraction of the beam's focal spot: the first null of a square aperture D at depth z is λ z / D
+from the axis (Goodman, *Introduction to Fourier Optics*, §4.4: the sinc of the aperture's
+transform), and the restoring force of a focus or a vortex's core wall peaks inside it; along z
+a beam trap's well is the focal depth, several mm, so δ_ax is a length of its own. (The
+octahedron, a cage λ/2 across, keeps its design speed.)
 """
 
 from __future__ import annotations
@@ -138,7 +141,8 @@ class GovernorConfig:
     raise_factor: float = 1.4
     raise_below: float = 0.7
     raise_every_s: float = 0.25
-    min_speed_m_s: float = 1e-4
+    min_speed_m_s: float = 2e-4  # the floor of a cut
+    rebase_after: int = 10  # states at the floor with the lag still too large → new zero
     smoothing: float = 0.5  # weight of the newest lag ratio
 
 
@@ -154,6 +158,8 @@ class Governor:
     raises: int = 0
     cuts: int = 0
     peak_ratio: float = 0.0
+    at_floor: int = 0  # consecutive states at the floor with the lag too large
+    rebases: int = 0
 
     def lag_ratio(self, lag_m: np.ndarray) -> float:
         """|lag| in units of the allowed ellipsoid (1 on its surface)."""
@@ -162,16 +168,25 @@ class Governor:
                           e[2] / self.cfg.axial_lag_m)
 
     def update(self, speed_m_s: float, rest_point_m: np.ndarray, particle_m: np.ndarray,
-               direction: np.ndarray, step_m: float, now_ns: int) -> float:
+               now_ns: int) -> float:
         """The new speed (m/s) after one state: the particle at ``particle_m`` in the trap
-        whose rest point is ``rest_point_m``, the path's unit ``direction`` there, the
-        current trap step (m)."""
-        lag = (np.asarray(rest_point_m, float) - np.asarray(particle_m, float)
-               - self.reference_m + 0.5 * step_m * np.asarray(direction, float))
+        whose rest point is ``rest_point_m``."""
+        raw = np.asarray(rest_point_m, float) - np.asarray(particle_m, float)
+        lag = raw - self.reference_m
         r = self.lag_ratio(lag)
         w = self.cfg.smoothing
         self.ratio = r if self.ratio is None else w * r + (1 - w) * self.ratio
         self.peak_ratio = max(self.peak_ratio, self.ratio)
+        if self.ratio > 1.0 and speed_m_s <= self.cfg.min_speed_m_s * 1.0001:
+            # cut to the floor and still too far: not drag (v τ is ~0 here) but where the
+            # particle rests along the path; it becomes the lag's zero
+            self.at_floor += 1
+            if self.at_floor >= self.cfg.rebase_after:
+                self.reference_m = raw.copy()
+                self.ratio, self.at_floor = None, 0
+                self.rebases += 1
+            return speed_m_s
+        self.at_floor = 0
         if self.ratio > 1.0:
             self.cuts += 1
             self.raised_ns = now_ns  # no raise until the cut has shown
@@ -267,16 +282,13 @@ class Carrier:
     end_fixes: int = 0  # re-aims at the target after the carrot reached it
 
     def observe(self, trap_id: int, rest_point_m: np.ndarray, particle_m: np.ndarray,
-                update_period_s: float, now_ns: int) -> None:
+                now_ns: int) -> None:
         """One state of the particle in the applied trap (id, its rest point): the governor
         adapts the speed (no-op without one, or for a trap this carry did not place)."""
         g = self.governor
         if g is None or trap_id not in self.placed_s_m or self.at_end():
             return
-        s = self.placed_s_m[trap_id]
-        step = min(self.speed_m_s * update_period_s, self.cfg.max_step_m)
-        self.speed_m_s = g.update(self.speed_m_s, rest_point_m, particle_m,
-                                  self.path.direction_at(s), step, now_ns)
+        self.speed_m_s = g.update(self.speed_m_s, rest_point_m, particle_m, now_ns)
 
     @property
     def target_m(self) -> np.ndarray:

@@ -180,25 +180,28 @@ class ControllerConfig:
     move_max_replans: int = 3
     # Speed governor for beam traps (services/controller/carry.py, Governor): after the design
     # speed the carry's speed follows the measured lag; allowed lag sideways = this fraction of
-    # the focal spot's first-null radius λ z / D at the target's depth (0.5 × 0.58 mm = 0.29 mm
+    # the focal spot's first-null radius λ z / D at the target's depth (0.35 × 0.58 mm = 0.2 mm
     # at z = 45 mm; in the twin PDMS 700 µm is kept at a largest lag of 0.41 mm and lost at
-    # 0.6 mm, tools.holdmap --carry; in the loop 0.6 × lost 3 carries of 10 at ratio 1.4),
+    # 0.6 mm, tools.holdmap --carry; in the loop 0.6 × and 0.5 × lost 3 and 4 sideways PDMS
+    # 700 µm carries of 10, at lag ratios 1.05-1.5: the loop's steps reach a full max step);
     # along z move_lag_axial_m (PS 520 µm carried down the axis at 3.3 mm/s is kept with a
     # 0.75 mm lag). Raises: × move_raise_factor while the lag < move_raise_below × the allowed,
     # at most every move_raise_every_s (the lag shows a change after t_trans + τ + a frame ≈
     # 0.25 s; × 1.4 every 0.25 s overshot to 1.3-2.1 × the allowed). False: the design speed.
     move_governor: bool = True
-    move_lag_lateral_fraction: float = 0.5
+    move_lag_lateral_fraction: float = 0.35
     move_lag_axial_m: float = 6.0e-4
     move_raise_factor: float = 1.25
     move_raise_below: float = 0.6
     move_raise_every_s: float = 0.3
-    move_min_speed_m_s: float = 1.0e-4
     # The rest error changes along a path (off the axis a particle rests 0.1-0.5 mm from where
     # the on-axis table aims): per state this fraction of the particle's offset across the path
     # (at most move_track_max_step_m) is added to the rest offset the next steps are aimed
     # with; at the end, at rest beside the target, it is re-aimed by what is left (at most
     # move_end_fixes times, each after the trap has settled learn_settle_s).
+    # the governor's floor; a lag that stays above the allowed while the speed sits there is
+    # not drag but a rest error along the path: it becomes the lag's new zero
+    move_min_speed_m_s: float = 2.0e-4
     move_track_gain: float = 0.2
     move_track_max_step_m: float = 5.0e-5
     move_end_fixes: int = 5

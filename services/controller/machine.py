@@ -649,7 +649,8 @@ class TrappingMachine:
         if g is None:
             return {}
         return {"governor": {"final_speed_m_s": c.speed_m_s, "raises": g.raises,
-                             "cuts": g.cuts, "peak_lag_ratio": g.peak_ratio,
+                             "cuts": g.cuts, "rebases": g.rebases,
+                             "peak_lag_ratio": g.peak_ratio,
                              "lag_ratio": g.ratio}}
 
     def _carry(self, st: m.ParticleState, now_ns: int, out: Output) -> None:
@@ -662,7 +663,7 @@ class TrappingMachine:
         latency = Latency.of(self.estimate, self.rig)
         if st is not self.carry_seen:  # each state once (ticks repeat the last one)
             self.carry_seen = st
-            c.observe(trap.trap_id, trap.rest_point_m, p, latency.t_trans_p90_s, now_ns)
+            c.observe(trap.trap_id, trap.rest_point_m, p, now_ns)
             self._track(c, trap, p)
         if not self._settled():
             return
