@@ -161,6 +161,12 @@ class Governor:
     at_floor: int = 0  # consecutive states at the floor with the lag too large
     rebases: int = 0
 
+    def allowed_along(self, direction: np.ndarray) -> float:
+        """The allowed lag (m) along a unit ``direction``: the ellipsoid's radius there."""
+        d = np.asarray(direction, float)
+        return 1.0 / max(math.hypot(math.hypot(d[0], d[1]) / self.cfg.lateral_lag_m,
+                                    d[2] / self.cfg.axial_lag_m), 1e-12)
+
     def lag_ratio(self, lag_m: np.ndarray) -> float:
         """|lag| in units of the allowed ellipsoid (1 on its surface)."""
         e = np.asarray(lag_m, float)

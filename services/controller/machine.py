@@ -592,10 +592,12 @@ class TrappingMachine:
         latency = Latency.of(self.estimate, self.rig)
         governed = self.cfg.move_governor and trap.kind in BEAM_KINDS
         gcfg = self.cfg.governor_config(self.rig, float(cmd.position_m[2]))
+        first = path.direction_at(0.0)
         lim = speed_limit_m_s(
             self.cfg.move_stiffness_n_m(trap.kind, self.rig.array.force_model),
-            # a governed carry starts at the lag it will be held to (the softer, lateral one)
-            gcfg.lateral_lag_m if governed else self.cfg.move_allowed_lag_m,
+            # a governed carry starts at the lag it will be held to along its first segment
+            Governor(gcfg, 0.0, np.zeros(3)).allowed_along(first) if governed
+            else self.cfg.move_allowed_lag_m,
             self.cfg.move_design_diameter_m, self.rig.medium.density_kg_m3,
             self.rig.medium.viscosity_pa_s, self.cfg.move_max_step_m,
             latency.t_trans_p90_s, cap)
