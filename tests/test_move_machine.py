@@ -340,7 +340,8 @@ def test_the_governor_raises_a_stiffly_held_carry_to_the_step_limit():
     run_move(mc, start, tid, tau_s=0.02, frames=300)
     assert mc.state == HOLDING and "arrived" in mc.reason
     gov = mc.last_move["governor"]
-    step_limit = 3e-4 / RIG.timing.t_trans_default_s
+    # sideways no step is longer than the allowed lateral lag (0.18 mm at z = 40 mm)
+    step_limit = mc_cfg_governor(float(target[2])).lateral_lag_m / RIG.timing.t_trans_default_s
     assert 0.9 * step_limit <= gov["final_speed_m_s"] <= step_limit + 1e-12
     assert gov["cuts"] == 0 and gov["raises"] >= 4
     assert mc.last_move["duration_s"] < 0.5 * 0.010 / design  # at the design speed: 14 s
@@ -348,15 +349,17 @@ def test_the_governor_raises_a_stiffly_held_carry_to_the_step_limit():
 
 def test_the_governor_slows_a_sluggish_particle_to_the_allowed_lag():
     """A particle with τ = 0.4 s (the drag over a stiffness ~20 × lower than the design's) at
-    the step-limited 3.3 mm/s would trail its trap by v τ ≈ 1.3 mm, five times the allowed
-    0.26 mm (0.5 λ z / D at z = 40 mm): the governor slows the carry until v τ + step/2 ≈ the
-    allowed lag, and the particle arrives."""
+    the step-limited 2.0 mm/s would trail its trap by v τ ≈ 0.8 mm, four times the allowed
+    0.18 mm (0.35 λ z / D at z = 40 mm): the governor slows the carry until its lag is about
+    the allowed, and the particle arrives."""
     mc, cmd, tid = held_machine("negative")
     start = cmd.position_m
     target = start + np.array([0.0, 0.006, 0.0])
     move(mc, target, now(tid))
-    assert mc.details()["move"]["speed_m_s"] == pytest.approx(3e-4 / RIG.timing.t_trans_default_s)
     allowed = mc_cfg_governor(float(target[2])).lateral_lag_m
+    # the step limit: a sideways step is at most the allowed lateral lag
+    assert mc.details()["move"]["speed_m_s"] == pytest.approx(
+        allowed / RIG.timing.t_trans_default_s)
     log: list[np.ndarray] = []
     path, _ = run_move(mc, start, tid, tau_s=0.4, frames=400, applied_log=log)
     assert mc.state == HOLDING and "arrived" in mc.reason and mc.last_move["kept"]

@@ -592,15 +592,19 @@ class TrappingMachine:
         latency = Latency.of(self.estimate, self.rig)
         governed = self.cfg.move_governor and trap.kind in BEAM_KINDS
         gcfg = self.cfg.governor_config(self.rig, float(cmd.position_m[2]))
-        first = path.direction_at(0.0)
+        step, lag = self.cfg.move_max_step_m, self.cfg.move_allowed_lag_m
+        if governed:
+            # held to the allowed lag along the path: the design speed starts from it, and no
+            # step is longer (a step is a jump of the trap against the particle: in the twin
+            # PDMS 700 µm carried sideways in 0.3 mm steps was lost, in 0.225 mm kept)
+            allowed = [Governor(gcfg, 0.0, np.zeros(3)).allowed_along(path.direction_at(s))
+                       for s in path.cum[:-1]]
+            lag = allowed[0]
+            step = min(step, *allowed)
         lim = speed_limit_m_s(
-            self.cfg.move_stiffness_n_m(trap.kind, self.rig.array.force_model),
-            # a governed carry starts at the lag it will be held to along its first segment
-            Governor(gcfg, 0.0, np.zeros(3)).allowed_along(first) if governed
-            else self.cfg.move_allowed_lag_m,
+            self.cfg.move_stiffness_n_m(trap.kind, self.rig.array.force_model), lag,
             self.cfg.move_design_diameter_m, self.rig.medium.density_kg_m3,
-            self.rig.medium.viscosity_pa_s, self.cfg.move_max_step_m,
-            latency.t_trans_p90_s, cap)
+            self.rig.medium.viscosity_pa_s, step, latency.t_trans_p90_s, cap)
         if self.carrier is not None:
             self._end_move("re-targeted by operator", now_ns, kept=True)
         # The particle rests ε from where this trap was meant to rest it (the hologram's rest
@@ -616,7 +620,7 @@ class TrappingMachine:
                 gcfg, max_speed_m_s=min(lim.step_m_s, lim.cap_m_s),
                 reference_m=np.zeros(3), raised_ns=now_ns)
         self.carrier = Carrier(path, lim.speed_m_s, CarryConfig(
-            max_step_m=self.cfg.move_max_step_m, min_step_m=self.cfg.move_min_step_m,
+            max_step_m=step, min_step_m=self.cfg.move_min_step_m,
             replan_lag_m=self.cfg.move_replan_lag_m, allowed_lag_m=self.cfg.move_allowed_lag_m,
             replan_slowdown=self.cfg.move_replan_slowdown,
             max_replans=self.cfg.move_max_replans, arrive_m=self.cfg.move_arrive_m),
