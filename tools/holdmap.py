@@ -94,7 +94,11 @@ class Bench:
         self.tw = Twin(rig, load_scenario(Path(scenario), rig,
                                           ["physics.dt_s=0.001", *scenario_set]))
         self.comp = RestCompensator(rig, self.tw.geom)
-        self.material = MATERIALS[self.tw.particle.material.name]
+        # the rest table the loop places with: the particle's own material when it is a named
+        # one, else that of its contrast (as the controller's rest_material_* name them)
+        mat = self.tw.particle.material
+        self.material = MATERIALS.get(mat.name) or MATERIALS[
+            "PS" if contrast_of(mat, rig.medium) == "positive" else "PDMS"]
         self.model = make_force_model(self.tw.field.force_model, self.tw.particle,
                                       rig.medium, self.tw.geom.frequency_hz)
         self.weight_n = float(-self.tw.body.net_weight_n[2])
