@@ -333,3 +333,35 @@ def test_a_rest_point_that_moves_more_than_the_centre_is_still_learned_in_time()
         tid += 1
     err = float(np.linalg.norm(rest - mc.target_m))
     assert err <= 5e-5, f"{err * 1e6:.0f} µm from the target {(tid - held_tid) / 15:.0f} s after"
+
+
+@pytest.mark.parametrize("learning", [True, False])
+def test_a_particle_that_escapes_the_planned_beam_is_tried_in_the_other_one(learning):
+    """An unknown particle (rest learning) that left the planned vortex is caught again with
+    the negative contrast's trap (the 53-kPa focus) on the retry: at ka ≈ 2-3 the contrast's
+    sign does not decide which beam holds it (a ρ 1100 kg/m³ elastic bead of 450 µm has no
+    stable point in the vortex at any level 0.09-0.24 and is held by the focus in the twin).
+    With the operator's material known (no learning) the planned trap stays."""
+    cfg = dict(confirm_s=0.5, lost_after_s=0.2)
+    if learning:
+        cfg.update(rest_learning=True, rest_compensation=False)
+    mc = pw_machine(**cfg)
+    arm(mc, "positive")
+    (cmd,) = acquire(mc)
+    assert cmd.kind == "vortex" and cmd.params["level"] == pytest.approx(0.135)
+    apply(mc, cmd, now(3))
+    centre = cmd.position_m + mc.rest_offset
+    mc.particle(pstate(4, centre, (0, 0, 0)), now(4))
+    assert mc.state == "confirming"
+    out = mc.particle(pstate(5, centre + np.array([0.004, 0.0, -0.004]), (0, 0, -0.01)),
+                      now(5))  # thrown out of the vortex sideways and down
+    reasons = [st.reason for st in out.states]
+    assert any(st.state == "lost" for st in out.states), reasons
+    assert mc.state == "acquiring"
+    (again,) = acquire(mc, first=20, pos=centre + np.array([0.004, 0.0, -0.012]))
+    if learning:
+        assert again.kind == "focus" and again.params == {"pressure_pa": pytest.approx(53e3)}
+        assert mc.details()["planned_as"] == "negative"
+        assert any("next with the focus" in r for r in reasons)
+    else:
+        assert again.kind == "vortex" and mc.details()["planned_as"] == "positive"

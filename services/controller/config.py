@@ -228,6 +228,9 @@ class ControllerConfig:
     # by 10 % (measured); 0.85 left PS 20-30 µm off instead of 10-20 (more of each sample's
     # noise).
     rest_learning: bool = False
+    # learning: after a particle escaped the planned beam trap, the next attempt uses the other
+    # contrast's beam trap (machine._alternate_trap: at ka ≈ 2-3 the sign does not decide)
+    learn_alternate_traps: bool = True
     learn_gain: float = 0.7
     learn_settle_s: float = 0.3
     learn_samples: int = 4

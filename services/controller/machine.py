@@ -165,6 +165,9 @@ class TrappingMachine:
         self.rig, self.base_cfg, self.cfg = rig, cfg, cfg
         self.state, self.previous, self.reason = IDLE, IDLE, "started"
         self.material, self.kind = "", ""
+        # the contrast whose planned trap (kind, drive, rest prior) is in use: the operator's,
+        # or, learning an unknown particle, the other one after the first did not hold it
+        self.plan_as = ""
         self.strategy: Strategy = make_strategy(cfg.strategy, rig, cfg)
         self.attempts = 0
         self.next_trap_id = first_trap_id
@@ -249,7 +252,8 @@ class TrappingMachine:
 
         return {
             "state": self.state, "previous": self.previous, "reason": self.reason,
-            "material": self.material, "trap_kind": self.kind, "strategy": self.strategy.name,
+            "material": self.material, "trap_kind": self.kind, "planned_as": self.plan_as,
+            "strategy": self.strategy.name,
             "attempts": self.attempts, "max_attempts": self.cfg.max_attempts,
             "streak": self.streak, "trap": trap(self.current), "applied": trap(self.applied),
             "dependencies": dict(self.deps), "heartbeat": self.heartbeat_enabled,
@@ -351,12 +355,12 @@ class TrappingMachine:
         trap = PlacedTrap(self.next_trap_id, kind, np.asarray(position_m, dtype=float),
                           self.rest_offset.copy())
         self.next_trap_id += 1
-        rest = self.cfg.rest_material(self.material) if kind != "off" and self.material else None
+        rest = self.cfg.rest_material(self.plan_as) if kind != "off" and self.plan_as else None
         # the planned trap's drive (a focus's pressure_pa for negative contrast under the
         # partial-wave model) goes with every trap of the armed kind
         params: dict[str, Any] = (
-            self.cfg.trap_params(self.material, self.rig.array.force_model)
-            if self.material and kind == self.kind else {})
+            self.cfg.trap_params(self.plan_as, self.rig.array.force_model)
+            if self.plan_as and kind == self.kind else {})
         if rest is not None:
             params["rest_material"] = rest
         out.traps.append(m.TrapCommand(
@@ -383,6 +387,25 @@ class TrappingMachine:
         self.streak, self.last_trigger, self.zone_since_ns = 0, None, None
         self.last_state = None
 
+    def _alternate_trap(self) -> str:
+        """Learning an unknown particle (``rest_learning`` and ``learn_alternate_traps``):
+        the planned beam trap of the other contrast for the next attempt, when both contrasts
+        plan beam traps (the partial-wave model). At ka ≈ 2-3 the contrast's sign does not
+        decide which beam holds a sphere: an elastic bead of ρ 1100 kg/m³, c_L 2400, c_T 1150
+        m/s, 450 µm (positive contrast) finds no stable point in the vortex at any level from
+        0.09 to 0.24 and is held by the 40-53 kPa focus (``tools.holdmap``, docs/results.md).
+        Returns the note for the retry's reason ("" when nothing changed)."""
+        if not (self.cfg.rest_learning and self.cfg.learn_alternate_traps and self.plan_as):
+            return ""
+        model = self.rig.array.force_model
+        other = "negative" if self.plan_as == "positive" else "positive"
+        kinds = (self.cfg.trap_kind(self.plan_as, model), self.cfg.trap_kind(other, model))
+        if kinds[0] == kinds[1] or not all(k in BEAM_KINDS for k in kinds):
+            return ""
+        self.plan_as, self.kind = other, kinds[1]
+        return (f"; next with the {kinds[1]} ({other} contrast's trap: the {kinds[0]} did "
+                "not hold it)")
+
     def _enter_placing(self, now_ns: int, out: Output) -> None:
         self.attempts += 1
         self.strategy.reset()
@@ -393,7 +416,7 @@ class TrappingMachine:
         # a new catch: the particle is expected at the planned trap's rest height above the
         # centre (0 without learning), which learning then corrects
         self.rest_offset = np.array([0.0, 0.0, self.cfg.rest_prior_m(
-            self.material, self.rig.array.force_model)]) if self.material else np.zeros(3)
+            self.plan_as, self.rig.array.force_model)]) if self.plan_as else np.zeros(3)
         self.learn_buf = []
         self.learn_follow = None
         self._go(PLACING, f"{self.streak} consecutive stereo detections: placing "
@@ -405,6 +428,7 @@ class TrappingMachine:
 
     def _lose(self, why: str, now_ns: int, out: Output, keep_trap: bool = False) -> None:
         """Lost: retry (array off unless ``keep_trap``) or, out of attempts, fail (off)."""
+        was_in_trap = self.state in (CONFIRMING, *HELD)
         self._go(LOST, why, now_ns, out)
         if self.attempts >= self.cfg.max_attempts:
             self._off(out)
@@ -415,7 +439,8 @@ class TrappingMachine:
             self._off(out)
         self._restart_acquisition()
         self.resume_deadline_ns = 0
-        self._go(ACQUIRING, f"retry after: {why}", now_ns, out)
+        switched = self._alternate_trap() if was_in_trap else ""
+        self._go(ACQUIRING, f"retry after: {why}{switched}", now_ns, out)
         missing = self._missing()
         if missing:  # nothing held any more: a missing dependency is a fault again
             self.degraded.clear()
@@ -486,7 +511,7 @@ class TrappingMachine:
                 return self._refuse(f"arm refused: {exc}", out)
             self.cfg = replace(cfg, strategy=name)
             self.strategy = make_strategy(name, self.rig, self.cfg)
-            self.material = cmd.material
+            self.material = self.plan_as = cmd.material
             self.kind = self.cfg.trap_kind(cmd.material, self.rig.array.force_model)
             self.attempts = 0
             self.off_pending = 0
@@ -543,7 +568,7 @@ class TrappingMachine:
             return self._refuse(
                 f"trap refused: field 'position_m' = {_mm(pos)}: outside the workspace "
                 f"{_mm(np.asarray(ws.min_m))} .. {_mm(np.asarray(ws.max_m))}", out)
-        self.material = cmd.material
+        self.material = self.plan_as = cmd.material
         self.off_pending = 0
         self._restart_acquisition()
         self.rest_offset = np.zeros(3)
@@ -970,7 +995,7 @@ class TrappingMachine:
             where = f"trap {trap.trap_id} ({kind} at {_mm(pos)}) committed on the boards"
             if was == MANUAL or material not in TRAP_OF_MATERIAL or (
                     self.cfg.trap_kind(material, self.rig.array.force_model) != kind):
-                self.material = material
+                self.material = self.plan_as = material
                 self._go(MANUAL, f"resumed after a restart: {where}, kept as a manual trap "
                                  f"(was {was or 'unknown'})", now_ns, out)
                 return out
@@ -1001,7 +1026,7 @@ class TrappingMachine:
         name = strategy if strategy in STRATEGIES else self.base_cfg.strategy
         self.cfg = replace(self.base_cfg, strategy=name)
         self.strategy = make_strategy(name, self.rig, self.cfg)
-        self.material = material
+        self.material = self.plan_as = material
         self.kind = self.cfg.trap_kind(material, self.rig.array.force_model)
         self.attempts = 0
         self.off_pending = 0
