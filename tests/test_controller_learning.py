@@ -365,3 +365,30 @@ def test_a_particle_that_escapes_the_planned_beam_is_tried_in_the_other_one(lear
         assert any("next with the focus" in r for r in reasons)
     else:
         assert again.kind == "vortex" and mc.details()["planned_as"] == "positive"
+
+
+def test_a_particle_lifted_far_above_the_beam_gets_a_weaker_drive():
+    """A light bead (ρ 1020 kg/m³, 300 µm) rests 5-6.6 mm above the planned vortex's focus at
+    level 0.135, where the diverging beam hardly moves with the centre: learning weakens the
+    drive (level × 0.8 per step, not below 0.6 of the plan) instead of moving the centre,
+    and a particle within the plan's 1.0-3.2 mm band keeps the planned level."""
+    mc = pw_machine(confirm_s=0.2, rest_learning=True, rest_compensation=False)
+    cmd, tid = hold_in(mc, np.array([0.0, 0.0, 5.0e-3]))
+    levels = [cmd.params["level"]]
+    for _ in range(60):  # the particle stays 5 mm above every centre it is given
+        t = now(tid)
+        out = mc.particle(pstate(tid, mc.current.position_m + np.array([0, 0, 5.0e-3]),
+                                 (0, 0, 0)), t)
+        for c in out.traps:  # applied at once
+            apply(mc, c, t)
+            levels.append(c.params["level"])
+        tid += 1
+    planned = 0.135
+    assert levels[0] == pytest.approx(planned)
+    assert levels[1] == pytest.approx(0.8 * planned)
+    assert min(levels) >= 0.6 * planned - 1e-12
+    assert mc.details()["drive_changes"] == 2  # 0.8, 0.64; a third (0.512) is below 0.6
+    # a new catch starts again from the planned drive
+    mc2 = pw_machine(confirm_s=0.2, rest_learning=True, rest_compensation=False)
+    cmd2, _ = hold_in(mc2, np.array([0.0, 0.0, 2.5e-3]))
+    assert cmd2.params["level"] == pytest.approx(planned) and mc2.drive_scale == 1.0

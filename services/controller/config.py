@@ -72,6 +72,9 @@ class ControllerConfig:
         "move_raise_every_s": (0.0, 10.0),
         "move_min_speed_m_s": (1e-7, 0.1),
         "move_track_gain": (0.0, 1.0),
+        "learn_drive_max_height_m": (0.0, 0.05),
+        "learn_drive_step": (0.1, 1.0),
+        "learn_drive_min_scale": (0.05, 1.0),
         "move_track_max_step_m": (0.0, 0.005),
         "move_end_fixes": (0, 100),
         "move_arrive_m": (1e-6, 0.005),
@@ -231,6 +234,14 @@ class ControllerConfig:
     # learning: after a particle escaped the planned beam trap, the next attempt uses the other
     # contrast's beam trap (machine._alternate_trap: at ka ≈ 2-3 the sign does not decide)
     learn_alternate_traps: bool = True
+    # learning: a particle resting more than learn_drive_max_height_m above its beam trap's
+    # centre (the plan's traps rest the Table-I particles 1.0-3.2 mm above) is lifted by more
+    # than the plan assumed: the drive is scaled by learn_drive_step (force × step²), down to
+    # learn_drive_min_scale of the planned one (level 0.135 → 0.081: at 0.07 a light bead
+    # falls through the vortex in the twin)
+    learn_drive_max_height_m: float = 4.5e-3
+    learn_drive_step: float = 0.8
+    learn_drive_min_scale: float = 0.6
     learn_gain: float = 0.7
     learn_settle_s: float = 0.3
     learn_samples: int = 4

@@ -168,6 +168,10 @@ class TrappingMachine:
         # the contrast whose planned trap (kind, drive, rest prior) is in use: the operator's,
         # or, learning an unknown particle, the other one after the first did not hold it
         self.plan_as = ""
+        # learning: the planned drive (level, pressure_pa) × this; a particle lifted far above
+        # its beam trap's centre gets a weaker drive (machine._learn)
+        self.drive_scale = 1.0
+        self.drive_changes = 0
         self.strategy: Strategy = make_strategy(cfg.strategy, rig, cfg)
         self.attempts = 0
         self.next_trap_id = first_trap_id
@@ -264,6 +268,7 @@ class TrappingMachine:
             "target_m": None if self.target_m is None else self.target_m.tolist(),
             "rest_offset_m": self.rest_offset.tolist(), "rest_learning": self.cfg.rest_learning,
             "learn_updates": self.learn_updates, "learn_clamps": self.learn_clamps,
+            "drive_scale": self.drive_scale, "drive_changes": self.drive_changes,
             "degraded": {name: {"since_ns": since, "why": why}
                          for name, (since, why) in sorted(self.degraded.items())},
             "resumed": dict(self.resumed),
@@ -361,6 +366,9 @@ class TrappingMachine:
         params: dict[str, Any] = (
             self.cfg.trap_params(self.plan_as, self.rig.array.force_model)
             if self.plan_as and kind == self.kind else {})
+        for name in ("level", "pressure_pa"):  # the field ∝ the drive: force × scale²
+            if name in params and self.drive_scale != 1.0:
+                params[name] = float(params[name]) * self.drive_scale
         if rest is not None:
             params["rest_material"] = rest
         out.traps.append(m.TrapCommand(
@@ -419,6 +427,7 @@ class TrappingMachine:
             self.plan_as, self.rig.array.force_model)]) if self.plan_as else np.zeros(3)
         self.learn_buf = []
         self.learn_follow = None
+        self.drive_scale = 1.0
         self._go(PLACING, f"{self.streak} consecutive stereo detections: placing "
                           f"({self.strategy.name}, attempt {self.attempts}/"
                           f"{self.cfg.max_attempts})", now_ns, out)
@@ -769,6 +778,22 @@ class TrappingMachine:
             return
         rest = np.mean(self.learn_buf, axis=0)
         self.learn_buf = []
+        height = float(rest[2] - trap.position_m[2])
+        weaker = self.drive_scale * cfg.learn_drive_step
+        if (trap.kind in BEAM_KINDS and height > cfg.learn_drive_max_height_m
+                and weaker >= cfg.learn_drive_min_scale - 1e-12):
+            # lifted far above the centre: the drive is too strong for this particle, and the
+            # diverging beam up there hardly moves with the centre (a ρ 1020 kg/m³ bead of 300
+            # µm rests 6.6 mm above the vortex's focus at 0.135 and stayed there when the
+            # centre moved 1.7 mm down): weaken the drive (force × step²), same target
+            self.drive_scale = weaker
+            self.drive_changes += 1
+            self.learn_follow = None
+            self.current = self._place_rest(trap.kind, self.target_m, st.trace.stamped(STAGE),
+                                            out)
+            out.notes.append(f"drive × {self.drive_scale:.3f}: the particle rests "
+                             f"{_mm(height)} above the trap's centre")
+            return
         follow = self.learn_follow  # learning.py: has it followed the last correction?
         if follow is not None and follow.trap_id != trap.trap_id:
             follow = None  # another trap since (a carry, a resume): no correction to follow
