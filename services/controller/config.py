@@ -73,6 +73,7 @@ class ControllerConfig:
         "move_min_speed_m_s": (1e-7, 0.1),
         "move_track_gain": (0.0, 1.0),
         "learn_drive_max_height_m": (0.0, 0.05),
+        "learn_unrest_s": (0.1, 60.0),
         "learn_drive_step": (0.1, 1.0),
         "learn_drive_min_scale": (0.05, 1.0),
         "move_track_max_step_m": (0.0, 0.005),
@@ -240,6 +241,8 @@ class ControllerConfig:
     # learn_drive_min_scale of the planned one (level 0.135 → 0.081: at 0.07 a light bead
     # falls through the vortex in the twin)
     learn_drive_max_height_m: float = 4.5e-3
+    # ... and when the particle in its beam trap is not at rest for learn_unrest_s (it orbits)
+    learn_unrest_s: float = 1.5
     learn_drive_step: float = 0.8
     learn_drive_min_scale: float = 0.6
     learn_gain: float = 0.7

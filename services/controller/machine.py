@@ -172,6 +172,7 @@ class TrappingMachine:
         # its beam trap's centre gets a weaker drive (machine._learn)
         self.drive_scale = 1.0
         self.drive_changes = 0
+        self.unrest_since_ns: int | None = None  # in the trap and moving since (learning)
         self.strategy: Strategy = make_strategy(cfg.strategy, rig, cfg)
         self.attempts = 0
         self.next_trap_id = first_trap_id
@@ -761,6 +762,41 @@ class TrappingMachine:
             corr *= self.cfg.move_track_max_step_m / n
         self.rest_offset = self.rest_offset + corr
 
+    def _weaken(self, trap: PlacedTrap, why: str, trace: m.Trace | None, out: Output) -> bool:
+        """Scale the beam trap's drive by ``learn_drive_step`` and re-place it for the same
+        target (False when that would go below ``learn_drive_min_scale``)."""
+        weaker = self.drive_scale * self.cfg.learn_drive_step
+        if trap.kind not in BEAM_KINDS or weaker < self.cfg.learn_drive_min_scale - 1e-12:
+            return False
+        self.drive_scale = weaker
+        self.drive_changes += 1
+        self.learn_follow = None
+        target = self.target_m if self.target_m is not None else trap.rest_point_m
+        self.current = self._place_rest(trap.kind, target, trace, out)
+        out.notes.append(f"drive × {self.drive_scale:.3f}: {why}")
+        return True
+
+    def _calm(self, st: m.ParticleState, trap: PlacedTrap, now_ns: int, out: Output) -> None:
+        """Learning: a particle in a beam trap that does not come to rest for
+        ``learn_unrest_s`` (confirming or held) orbits it: the wall's restoring force is
+        weaker than the beam's non-conservative push, and both scale with the drive's square
+        only for the same particle, so the balance is the particle's: weaken the drive. (A
+        ρ 1100 kg/m³ elastic bead of 450 µm in the focus: K_lat +2 µN/m at 30 kPa, −12 at 40,
+        −20 at 53; held at rest at 30 kPa in the twin.)"""
+        if not (self.cfg.rest_learning and self._settled()
+                and self.state in (CONFIRMING, HOLDING)):
+            self.unrest_since_ns = None
+            return
+        if float(np.linalg.norm(st.velocity_m_s)) < self.cfg.rest_speed_m_s:
+            self.unrest_since_ns = None
+            return
+        if self.unrest_since_ns is None:
+            self.unrest_since_ns = now_ns
+        elif (now_ns - self.unrest_since_ns) * 1e-9 >= self.cfg.learn_unrest_s:
+            self.unrest_since_ns = now_ns
+            self._weaken(trap, f"not at rest in the trap for {self.cfg.learn_unrest_s:.1f} s",
+                         st.trace.stamped(STAGE), out)
+
     # -- learning where the particle rests ---------------------------------------------------
     def _learn(self, st: m.ParticleState, now_ns: int, out: Output) -> None:
         """One step of the rest-offset integrator (config ``rest_learning``, its bounds)."""
@@ -779,20 +815,13 @@ class TrappingMachine:
         rest = np.mean(self.learn_buf, axis=0)
         self.learn_buf = []
         height = float(rest[2] - trap.position_m[2])
-        weaker = self.drive_scale * cfg.learn_drive_step
-        if (trap.kind in BEAM_KINDS and height > cfg.learn_drive_max_height_m
-                and weaker >= cfg.learn_drive_min_scale - 1e-12):
-            # lifted far above the centre: the drive is too strong for this particle, and the
-            # diverging beam up there hardly moves with the centre (a ρ 1020 kg/m³ bead of 300
-            # µm rests 6.6 mm above the vortex's focus at 0.135 and stayed there when the
-            # centre moved 1.7 mm down): weaken the drive (force × step²), same target
-            self.drive_scale = weaker
-            self.drive_changes += 1
-            self.learn_follow = None
-            self.current = self._place_rest(trap.kind, self.target_m, st.trace.stamped(STAGE),
-                                            out)
-            out.notes.append(f"drive × {self.drive_scale:.3f}: the particle rests "
-                             f"{_mm(height)} above the trap's centre")
+        # lifted far above the centre: the drive is too strong for this particle, and the
+        # diverging beam up there hardly moves with the centre (a ρ 1020 kg/m³ bead of 300 µm
+        # rests 6.6 mm above the vortex's focus at 0.135 and stayed there when the centre
+        # moved 1.7 mm down): weaken the drive (force × step²), same target
+        if height > cfg.learn_drive_max_height_m and self._weaken(
+                trap, f"the particle rests {_mm(height)} above the trap's centre",
+                st.trace.stamped(STAGE), out):
             return
         follow = self.learn_follow  # learning.py: has it followed the last correction?
         if follow is not None and follow.trap_id != trap.trap_id:
@@ -896,6 +925,7 @@ class TrappingMachine:
             self._carry(st, now_ns, out)
             return
         self._servo(st, trap, now_ns, out)
+        self._calm(st, trap, now_ns, out)
         self._learn(st, now_ns, out)
         if self.state == CONFIRMING:
             if speed >= self.cfg.rest_speed_m_s:
