@@ -392,3 +392,33 @@ def test_a_particle_lifted_far_above_the_beam_gets_a_weaker_drive():
     mc2 = pw_machine(confirm_s=0.2, rest_learning=True, rest_compensation=False)
     cmd2, _ = hold_in(mc2, np.array([0.0, 0.0, 2.5e-3]))
     assert cmd2.params["level"] == pytest.approx(planned) and mc2.drive_scale == 1.0
+
+
+def test_a_particle_orbiting_in_the_beam_gets_a_weaker_drive():
+    """In the zone of the focus but never at rest (it orbits: the ρ 1100 kg/m³ bead of 450 µm
+    at 53 kPa): after learn_unrest_s the drive is weakened (pressure_pa × 0.8); at rest it is
+    left alone. Without learning nothing changes."""
+    for learning in (True, False):
+        cfg = dict(confirm_s=0.2, lost_after_s=5.0)
+        if learning:
+            cfg.update(rest_learning=True, rest_compensation=False)
+        mc = pw_machine(**cfg)
+        arm(mc, "negative")
+        (cmd,) = acquire(mc)
+        assert cmd.kind == "focus"
+        apply(mc, cmd, now(3))
+        rest = cmd.position_m + mc.rest_offset
+        sent = []
+        for k in range(4, 4 + 15 * 3):  # 3 s circling 0.3 mm about the rest point at 2 mm/s
+            a = 2 * np.pi * k / 15
+            p = rest + 3e-4 * np.array([np.cos(a), np.sin(a), 0.0])
+            out = mc.particle(pstate(k, p, 2e-3 * np.array([-np.sin(a), np.cos(a), 0.0])),
+                              now(k))
+            for c in out.traps:
+                apply(mc, c, now(k))
+                sent.append(c)
+        if learning:
+            assert sent and sent[0].params["pressure_pa"] == pytest.approx(0.8 * 53e3)
+            assert mc.details()["drive_changes"] >= 1
+        else:
+            assert not sent and mc.details()["drive_changes"] == 0
