@@ -335,6 +335,18 @@ def test_a_rest_point_that_moves_more_than_the_centre_is_still_learned_in_time()
     assert err <= 5e-5, f"{err * 1e6:.0f} µm from the target {(tid - held_tid) / 15:.0f} s after"
 
 
+def caught(material: str, learning: bool, **cfg) -> tuple[TrappingMachine, m.TrapCommand]:
+    """A partial-wave machine (rest learning on or off) armed for ``material`` whose first
+    trap has been placed and applied."""
+    if learning:
+        cfg.update(rest_learning=True, rest_compensation=False)
+    mc = pw_machine(**cfg)
+    arm(mc, material)
+    (cmd,) = acquire(mc)
+    apply(mc, cmd, now(3))
+    return mc, cmd
+
+
 @pytest.mark.parametrize("learning", [True, False])
 def test_a_particle_that_escapes_the_planned_beam_is_tried_in_the_other_one(learning):
     """An unknown particle (rest learning) that left the planned vortex is caught again with
@@ -342,14 +354,8 @@ def test_a_particle_that_escapes_the_planned_beam_is_tried_in_the_other_one(lear
     sign does not decide which beam holds it (a ρ 1100 kg/m³ elastic bead of 450 µm has no
     stable point in the vortex at any level 0.09-0.24 and is held by the focus in the twin).
     With the operator's material known (no learning) the planned trap stays."""
-    cfg = dict(confirm_s=0.5, lost_after_s=0.2)
-    if learning:
-        cfg.update(rest_learning=True, rest_compensation=False)
-    mc = pw_machine(**cfg)
-    arm(mc, "positive")
-    (cmd,) = acquire(mc)
+    mc, cmd = caught("positive", learning, confirm_s=0.5, lost_after_s=0.2)
     assert cmd.kind == "vortex" and cmd.params["level"] == pytest.approx(0.135)
-    apply(mc, cmd, now(3))
     centre = cmd.position_m + mc.rest_offset
     mc.particle(pstate(4, centre, (0, 0, 0)), now(4))
     assert mc.state == "confirming"
@@ -399,14 +405,8 @@ def test_a_particle_orbiting_in_the_beam_gets_a_weaker_drive():
     at 53 kPa): after learn_unrest_s the drive is weakened (pressure_pa × 0.8); at rest it is
     left alone. Without learning nothing changes."""
     for learning in (True, False):
-        cfg = dict(confirm_s=0.2, lost_after_s=5.0)
-        if learning:
-            cfg.update(rest_learning=True, rest_compensation=False)
-        mc = pw_machine(**cfg)
-        arm(mc, "negative")
-        (cmd,) = acquire(mc)
+        mc, cmd = caught("negative", learning, confirm_s=0.2, lost_after_s=5.0)
         assert cmd.kind == "focus"
-        apply(mc, cmd, now(3))
         rest = cmd.position_m + mc.rest_offset
         sent = []
         for k in range(4, 4 + 15 * 3):  # 3 s circling 0.3 mm about the rest point at 2 mm/s
