@@ -170,7 +170,8 @@ class ControllerConfig:
     # Under the partial-wave model (the rig's default since issue 16) the planned traps are
     # driven below full level and much softer: the softest stiffness of the planned vortex
     # (level 0.135) on PS 400 µm and of the planned focus (53 kPa) on PDMS 500 µm at their rest
-    # points is ≈ 19 µN/m (docs/acoustics.md §9.9), so carrying runs at ≈ 0.8 mm/s.
+    # points is ≈ 19 µN/m (docs/acoustics.md §9.9): the carry's starting speed (0.8-1.5 mm/s
+    # for the allowed lag along the path); the speed governor then follows the measured lag.
     move_stiffness_partial_wave_n_m: float = 1.9e-5
     move_design_diameter_m: float = 400e-6
     move_allowed_lag_m: float = 1.5e-4
