@@ -422,3 +422,30 @@ def test_a_particle_orbiting_in_the_beam_gets_a_weaker_drive():
             assert mc.details()["drive_changes"] >= 1
         else:
             assert not sent and mc.details()["drive_changes"] == 0
+
+
+def test_a_particle_resting_outside_the_workspace_is_not_held_however_far_the_zone_reaches():
+    """A learned offset (up to 5 mm) and the capsule let a trap's zone reach below the
+    workspace: a bead hung 4-7 mm under a focus at z ≈ 17 mm (the workspace ends at 25 mm) was
+    counted as held. Outside the workspace the distance counts as out of the zone."""
+    def zone_moved_down_after_holding(z_m: float) -> list[str]:
+        mc = machine(confirm_s=0.2)
+        arm(mc, "negative")
+        (cmd,) = acquire(mc, pos=np.array([0.025, 0.025, z_m]))
+        apply(mc, cmd, now(3))
+        tid = 4
+        while mc.state != HOLDING and tid < 40:
+            mc.particle(pstate(tid, cmd.position_m, (0, 0, 0)), now(tid))
+            tid += 1
+        assert mc.state == HOLDING
+        # as if learning had moved the zone 9 mm down: the particle at rest on its rest point
+        mc.applied = replace(mc.applied, rest_offset_m=np.array([0.0, 0.0, -9e-3]))
+        states = []
+        for k in range(tid, tid + 10):
+            out = mc.particle(pstate(k, mc.applied.rest_point_m, (0, 0, 0)), now(k))
+            states += [st.state for st in out.states]
+        return states
+
+    bottom = RIG.workspace.min_m[2]
+    assert "lost" in zone_moved_down_after_holding(bottom + 1e-3)  # it rests 8 mm below
+    assert "lost" not in zone_moved_down_after_holding(bottom + 13e-3)  # inside: still held

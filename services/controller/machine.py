@@ -903,6 +903,11 @@ class TrappingMachine:
         if not stereo:  # one view: only the axes that camera measures (the rest is a model)
             off = off[np.asarray(st.known_axes, bool)] if len(st.known_axes) == 3 else off
         dist = float(np.linalg.norm(off))
+        if stereo:
+            # a particle outside the workspace is not held there, whatever the trap's zone (a
+            # learned offset reaches 5 mm: a bead hung 4-7 mm under a focus at z ≈ 17 mm, the
+            # workspace ending at 25 mm, counted as held)
+            dist = max(dist, self._outside_workspace_m(np.asarray(st.position_m, float)))
         speed = float(np.linalg.norm(st.velocity_m_s))
         inside = dist <= radius
         if self.state == PLACING:
@@ -939,6 +944,12 @@ class TrappingMachine:
                 self.resume_deadline_ns = 0
                 self._go(HOLDING, f"held: in the zone ({_mm(dist)} from trap {trap.trap_id}) "
                                   f"and at rest for {rest_s:.2f} s{how}", now_ns, out)
+
+    def _outside_workspace_m(self, p: np.ndarray) -> float:
+        """How far ``p`` (m) lies outside the rig's workspace box (0 inside)."""
+        lo = np.asarray(self.rig.workspace.min_m, float)
+        hi = np.asarray(self.rig.workspace.max_m, float)
+        return float(np.linalg.norm(np.maximum(np.maximum(lo - p, p - hi), 0.0)))
 
     def _servo(self, st: m.ParticleState, trap: PlacedTrap, now_ns: int, out: Output) -> None:
         """Hold servo for octahedral traps (see :func:`servo_target`)."""
