@@ -303,10 +303,10 @@ def test_the_governor_weighs_the_lag_against_an_ellipsoid_and_rises_only_when_it
     assert g.lag_ratio(np.array([3e-4, 0, 0])) == pytest.approx(1.0)
     assert g.lag_ratio(np.array([0, 0, -6e-4])) == pytest.approx(1.0)
     assert g.lag_ratio(np.array([1.8e-4, 2.4e-4, 0])) == pytest.approx(1.0)
-    assert g.allowed_along(np.array([0.6, 0.8, 0.0])) == pytest.approx(3e-4)
-    assert g.allowed_along(np.array([0.0, 0.0, -1.0])) == pytest.approx(6e-4)
+    assert g.cfg.allowed_along(np.array([0.6, 0.8, 0.0])) == pytest.approx(3e-4)
+    assert g.cfg.allowed_along(np.array([0.0, 0.0, -1.0])) == pytest.approx(6e-4)
     d45 = np.array([1.0, 0.0, -1.0]) / math.sqrt(2)
-    assert g.lag_ratio(g.allowed_along(d45) * d45) == pytest.approx(1.0)
+    assert g.lag_ratio(g.cfg.allowed_along(d45) * d45) == pytest.approx(1.0)
     z = np.zeros(3)
     # small lag: one raise per raise_every_s, never above the ceiling
     v = g.update(1e-3, z, z, now_ns=T0 + 3 * 10**8)

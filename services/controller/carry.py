@@ -145,6 +145,15 @@ class GovernorConfig:
     rebase_after: int = 10  # states at the floor with the lag still too large → new zero
     smoothing: float = 0.5  # weight of the newest lag ratio
 
+    def lag_ratio(self, lag_m: np.ndarray) -> float:
+        """|lag| in units of the allowed ellipsoid (1 on its surface)."""
+        e = np.asarray(lag_m, float)
+        return math.hypot(math.hypot(e[0], e[1]) / self.lateral_lag_m, e[2] / self.axial_lag_m)
+
+    def allowed_along(self, direction: np.ndarray) -> float:
+        """The allowed lag (m) along a unit ``direction``: the ellipsoid's radius there."""
+        return 1.0 / max(self.lag_ratio(direction), 1e-12)
+
 
 @dataclass
 class Governor:
@@ -161,17 +170,9 @@ class Governor:
     at_floor: int = 0  # consecutive states at the floor with the lag too large
     rebases: int = 0
 
-    def allowed_along(self, direction: np.ndarray) -> float:
-        """The allowed lag (m) along a unit ``direction``: the ellipsoid's radius there."""
-        d = np.asarray(direction, float)
-        return 1.0 / max(math.hypot(math.hypot(d[0], d[1]) / self.cfg.lateral_lag_m,
-                                    d[2] / self.cfg.axial_lag_m), 1e-12)
-
     def lag_ratio(self, lag_m: np.ndarray) -> float:
         """|lag| in units of the allowed ellipsoid (1 on its surface)."""
-        e = np.asarray(lag_m, float)
-        return math.hypot(math.hypot(e[0], e[1]) / self.cfg.lateral_lag_m,
-                          e[2] / self.cfg.axial_lag_m)
+        return self.cfg.lag_ratio(lag_m)
 
     def update(self, speed_m_s: float, rest_point_m: np.ndarray, particle_m: np.ndarray,
                now_ns: int) -> float:

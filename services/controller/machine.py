@@ -632,8 +632,7 @@ class TrappingMachine:
             # held to the allowed lag along the path: the design speed starts from it, and no
             # step is longer (a step is a jump of the trap against the particle: in the twin
             # PDMS 700 µm carried sideways in 0.3 mm steps was lost, in 0.225 mm kept)
-            allowed = [Governor(gcfg, 0.0, np.zeros(3)).allowed_along(path.direction_at(s))
-                       for s in path.cum[:-1]]
+            allowed = [gcfg.allowed_along(path.direction_at(s)) for s in path.cum[:-1]]
             lag = allowed[0]
             step = min(step, *allowed)
         lim = speed_limit_m_s(
@@ -646,8 +645,9 @@ class TrappingMachine:
         # table is made on the axis for one size: PDMS 700 µm rests ~0.7 mm below where the
         # 500-µm table puts it): every carry step would add ε to the path's start, and a
         # re-plan from the particle would repeat it. So ε joins the rest offset: each step's
-        # trap is aimed ε short, and the particle rests on the path.
-        eps = start - trap.rest_point_m
+        # trap is aimed ε short, and the particle rests on the path. (Re-targeted while moving
+        # the particle trails its trap by the drag lag, which is not a rest error.)
+        eps = start - trap.rest_point_m if s == HOLDING else np.zeros(3)
         self.rest_offset = self.rest_offset + eps
         governor = None
         if governed:
