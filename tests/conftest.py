@@ -16,6 +16,8 @@ only changed so that rig tests come first.
 
 from __future__ import annotations
 
+import os
+import tempfile
 from pathlib import Path
 
 import pytest
@@ -50,7 +52,4 @@ def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item
 def pytest_configure(config: pytest.Config) -> None:
     """Rest tables that services compute go to a cache dir of this run, not the user's
     (``common.acoustics.rest.default_cache_file``; the services the tests start inherit it)."""
-    import os
-    import tempfile
-
     os.environ.setdefault("ACOUSTRAP_CACHE_DIR", tempfile.mkdtemp(prefix="acoustrap-cache-"))

@@ -298,15 +298,16 @@ def mc_cfg_governor(depth_m: float):
 def test_the_governor_weighs_the_lag_against_an_ellipsoid_and_rises_only_when_it_has_shown():
     from services.controller.carry import Governor, GovernorConfig
 
-    g = Governor(GovernorConfig(lateral_lag_m=3e-4, axial_lag_m=6e-4, raise_every_s=0.25),
-                 max_speed_m_s=3e-3, reference_m=np.zeros(3))
-    assert g.lag_ratio(np.array([3e-4, 0, 0])) == pytest.approx(1.0)
-    assert g.lag_ratio(np.array([0, 0, -6e-4])) == pytest.approx(1.0)
-    assert g.lag_ratio(np.array([1.8e-4, 2.4e-4, 0])) == pytest.approx(1.0)
-    assert g.cfg.allowed_along(np.array([0.6, 0.8, 0.0])) == pytest.approx(3e-4)
-    assert g.cfg.allowed_along(np.array([0.0, 0.0, -1.0])) == pytest.approx(6e-4)
+    gc = GovernorConfig(lateral_lag_m=3e-4, axial_lag_m=6e-4, raise_factor=1.4,
+                        raise_below=0.7, raise_every_s=0.25, min_speed_m_s=2e-4)
+    g = Governor(gc, max_speed_m_s=3e-3, reference_m=np.zeros(3))
+    assert gc.lag_ratio(np.array([3e-4, 0, 0])) == pytest.approx(1.0)
+    assert gc.lag_ratio(np.array([0, 0, -6e-4])) == pytest.approx(1.0)
+    assert gc.lag_ratio(np.array([1.8e-4, 2.4e-4, 0])) == pytest.approx(1.0)
+    assert gc.allowed_along(np.array([0.6, 0.8, 0.0])) == pytest.approx(3e-4)
+    assert gc.allowed_along(np.array([0.0, 0.0, -1.0])) == pytest.approx(6e-4)
     d45 = np.array([1.0, 0.0, -1.0]) / math.sqrt(2)
-    assert g.lag_ratio(g.cfg.allowed_along(d45) * d45) == pytest.approx(1.0)
+    assert gc.lag_ratio(gc.allowed_along(d45) * d45) == pytest.approx(1.0)
     z = np.zeros(3)
     # small lag: one raise per raise_every_s, never above the ceiling
     v = g.update(1e-3, z, z, now_ns=T0 + 3 * 10**8)
@@ -315,11 +316,11 @@ def test_the_governor_weighs_the_lag_against_an_ellipsoid_and_rises_only_when_it
     v = 2.9e-3
     assert g.update(v, z, z, now_ns=T0 + 6 * 10**8) == pytest.approx(3e-3)
     # the particle 0.9 mm above its trap's rest point while going down: cut at once, by 1/r
-    g2 = Governor(GovernorConfig(3e-4, 6e-4, smoothing=1.0), 3e-3, np.zeros(3))
+    g2 = Governor(replace(gc, smoothing=1.0), 3e-3, np.zeros(3))
     v = g2.update(3e-3, np.array([0, 0, 0.0]), np.array([0, 0, 0.9e-3]), T0)
     assert v == pytest.approx(3e-3 / 1.5) and g2.cuts == 1
-    # the rest-table error at the start is not lag
-    g3 = Governor(GovernorConfig(3e-4, 6e-4, smoothing=1.0), 3e-3, np.array([0, 0, 1e-3]))
+    # what is the lag's zero (after a re-base) is not lag
+    g3 = Governor(replace(gc, smoothing=1.0), 3e-3, np.array([0, 0, 1e-3]))
     assert g3.update(1e-3, np.array([0, 0, 1e-3]), z, T0 + 10**9) > 1e-3
 
 
@@ -365,7 +366,7 @@ def test_the_governor_slows_a_sluggish_particle_to_the_allowed_lag():
     assert mc.state == HOLDING and "arrived" in mc.reason and mc.last_move["kept"]
     gov = mc.last_move["governor"]
     assert gov["cuts"] >= 1
-    assert gov["final_speed_m_s"] < 1.2e-3  # ≈ δ / (τ + T/2) = 0.7 mm/s, not 3.3
+    assert gov["final_speed_m_s"] < 1.2e-3  # ≈ δ / τ ≈ 0.5-0.7 mm/s, not the 2.0 it began at
     lag = np.array(log)[:, 1] - np.array(path[1:])[:, 1]  # the applied trap − the particle
     # at the design speed it would have reached 1.3 mm; after the first cuts (2 s) it stays
     # within a step of the allowed lag
@@ -434,8 +435,9 @@ def test_a_lag_that_persists_at_the_floor_speed_is_taken_as_a_rest_error():
     and the speed may rise again (without, the carry crept at the floor until its timeout)."""
     from services.controller.carry import Governor, GovernorConfig
 
-    g = Governor(GovernorConfig(2e-4, 6e-4, min_speed_m_s=2e-4, rebase_after=10,
-                                raise_every_s=0.0), 3e-3, np.zeros(3))
+    g = Governor(GovernorConfig(2e-4, 6e-4, raise_factor=1.25, raise_below=0.6,
+                                raise_every_s=0.0, min_speed_m_s=2e-4, rebase_after=10),
+                 3e-3, np.zeros(3))
     aim, seen = np.zeros(3), np.array([4e-4, 0.0, 0.0])
     v = 3e-3
     for k in range(40):

@@ -60,6 +60,7 @@ from common.acoustics.trapmetrics import find_equilibrium
 from common.acoustics.traps import drive_params, synthesize
 from common.rig import RigConfig, load_rig
 from services.controller.carry import drag_limited_speed_m_s
+from services.controller.config import ControllerConfig
 from services.simulator.scenario import load_scenario
 from services.simulator.twin import Twin
 from tools.twinhold import terminal_speed_m_s
@@ -95,10 +96,10 @@ class Bench:
                                           ["physics.dt_s=0.001", *scenario_set]))
         self.comp = RestCompensator(rig, self.tw.geom)
         # the rest table the loop places with: the particle's own material when it is a named
-        # one, else that of its contrast (as the controller's rest_material_* name them)
+        # one, else the one the controller names for its contrast (rest_material_*)
         mat = self.tw.particle.material
-        self.material = MATERIALS.get(mat.name) or MATERIALS[
-            "PS" if contrast_of(mat, rig.medium) == "positive" else "PDMS"]
+        named = ControllerConfig().rest_material(contrast_of(mat, rig.medium))
+        self.material = MATERIALS.get(mat.name) or MATERIALS[str(named)]
         self.model = make_force_model(self.tw.field.force_model, self.tw.particle,
                                       rig.medium, self.tw.geom.frequency_hz)
         self.weight_n = float(-self.tw.body.net_weight_n[2])

@@ -450,7 +450,8 @@ def run_move(system: System, target_m: np.ndarray, move_hold_s: float, timeout_s
     err = path_errors_m(during, start, target_m) if len(during) else np.zeros(0)
     try:
         account = system.rig.status("controller", timeout=2.0).details.get("last_move") or None
-    except Exception:  # the figures above stand without it
+    except (TimeoutError, ValueError):  # no reply, or one that does not decode: the figures
+        # above stand without it
         account = None
     return {
         "move_controller": account,

@@ -84,6 +84,14 @@ def table_entry(force_model: str, kind: str, material: str, diameter_m: float,
             "depth_m": np.asarray(depths_m).tolist(), "offset_m": np.asarray(offsets_m).tolist()}
 
 
+TableKey = tuple[str, str, float, str]  # (kind, material name, diameter m, params_key)
+
+
+def table_key(kind: str, material: str, diameter_m: float, params: DriveParams) -> TableKey:
+    """How a table is looked up: in memory, in the tables file and in the cache."""
+    return (kind, material, float(diameter_m), params_key(params))
+
+
 def rig_fingerprint(rig: RigConfig, samples: int, above_m: float) -> dict[str, Any]:
     """What a stored table depends on besides (model, kind, material, diameter): the array,
     the medium, the workspace, the number of depths and the search height."""
@@ -125,7 +133,7 @@ class RestCompensator:
                              f"{', '.join(FORCE_MODELS)}")
         self.samples = SAMPLES[self.force_model] if samples is None else int(samples)
         self.above_m = ABOVE_M[self.force_model]
-        self._tables: dict[tuple[str, str, float, str], tuple[np.ndarray, np.ndarray]] = {}
+        self._tables: dict[TableKey, tuple[np.ndarray, np.ndarray]] = {}
         self._lock = threading.Lock()
         self.fingerprint = json.loads(json.dumps(
             rig_fingerprint(self.rig, self.samples, self.above_m)))
@@ -138,17 +146,16 @@ class RestCompensator:
                 LOG.warning("rest-table cache %s unreadable, ignored: %s", cache_file, exc)
 
     def _read(self, path: Path | None
-              ) -> dict[tuple[str, str, float, str], tuple[np.ndarray, ...]]:
+              ) -> dict[TableKey, tuple[np.ndarray, ...]]:
         """The stored tables that fit this rig and model (an absent file: none)."""
         if path is None or not path.exists():
             return {}
         doc = json.loads(path.read_text(encoding="utf-8"))
         fp = self.fingerprint
-        out: dict[tuple[str, str, float, str], tuple[np.ndarray, ...]] = {}
+        out: dict[TableKey, tuple[np.ndarray, ...]] = {}
         for t in doc.get("tables", []):
             if t["force_model"] == self.force_model and t["rig"] == fp:
-                key = (t["kind"], t["material"], float(t["diameter_m"]),
-                       params_key(t.get("params")))
+                key = table_key(t["kind"], t["material"], t["diameter_m"], t.get("params"))
                 out[key] = (
                     np.array(t["depth_m"], dtype=float),
                     np.array(t["offset_m"], dtype=float).reshape(-1, 3),
@@ -174,7 +181,7 @@ class RestCompensator:
         Gor'kov, a few under the partial-wave force) — call :meth:`prepare` at start-up to
         keep it off the loop's path.
         Depths where no stable equilibrium exists are left out."""
-        key = (kind, material.name, float(diameter_m), params_key(params))
+        key = table_key(kind, material.name, diameter_m, params)
         with self._lock:
             if key in self._tables:
                 return self._tables[key]
@@ -238,7 +245,7 @@ class RestCompensator:
             *((k, mat, prm) for k, mat, prm in driven),
             *((k, mat, None) for k in kinds for mat in materials)]
         for i, (kind, mat, prm) in enumerate(jobs, 1):
-            key = (kind, mat.name, float(REFERENCE_DIAMETER_M), params_key(prm))
+            key = table_key(kind, mat.name, REFERENCE_DIAMETER_M, prm)
             computed = key not in self._tables and key not in self._stored
             t0 = time.monotonic()
             self.table(kind, mat, params=prm)

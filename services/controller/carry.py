@@ -36,9 +36,10 @@ the applied trap: the drag lag of a particle following a trap moving at v is v �
 relaxation time, so the lag says whether the trap keeps it. The lag vector e = (the applied
 trap's rest point − the particle; the rest table's error found at the start is already in the
 carry's rest offset, so it is not counted as lag) is weighed against an ellipsoid of allowed
-lag, δ_lat sideways and δ_ax along z: r = |(e_x, e_y)| / δ_lat ⊕ e_z / δ_ax, with half a trap
-step added along the path (the step's own share of the mean lag; the particle's largest distance
-from the trap is about v τ + one step). r is smoothed over states; above 1 the speed drops at
+lag, δ_lat sideways and δ_ax along z: r = |(e_x, e_y)| / δ_lat ⊕ e_z / δ_ax (e is sampled at
+random phases of the trap's steps, so it holds the staircase's share of the lag too; the
+particle's largest distance from the trap is about v τ + one step, hence no step longer than
+the allowed lag along it). r is smoothed over states; above 1 the speed drops at
 once by 1/r (at least × 0.6), below ``raise_below`` it rises by ``raise_factor`` at most once
 per ``raise_every_s`` (a little longer than the lag's response, τ + t_dip + t_trans ≈ 0.2 s),
 never above the step limit or the cap. A lag that stays too large while the speed sits at its
@@ -138,10 +139,10 @@ class GovernorConfig:
 
     lateral_lag_m: float
     axial_lag_m: float
-    raise_factor: float = 1.4
-    raise_below: float = 0.7
-    raise_every_s: float = 0.25
-    min_speed_m_s: float = 2e-4  # the floor of a cut
+    raise_factor: float
+    raise_below: float
+    raise_every_s: float
+    min_speed_m_s: float  # the floor of a cut
     rebase_after: int = 10  # states at the floor with the lag still too large → new zero
     smoothing: float = 0.5  # weight of the newest lag ratio
 
@@ -161,7 +162,7 @@ class Governor:
 
     cfg: GovernorConfig
     max_speed_m_s: float
-    reference_m: np.ndarray  # the lag vector at the start (rest-table error, not drag)
+    reference_m: np.ndarray  # the lag's zero (zeros; re-based to a lag persisting at the floor)
     ratio: float | None = None  # smoothed lag / allowed
     raised_ns: int = 0
     raises: int = 0
@@ -170,17 +171,13 @@ class Governor:
     at_floor: int = 0  # consecutive states at the floor with the lag too large
     rebases: int = 0
 
-    def lag_ratio(self, lag_m: np.ndarray) -> float:
-        """|lag| in units of the allowed ellipsoid (1 on its surface)."""
-        return self.cfg.lag_ratio(lag_m)
-
     def update(self, speed_m_s: float, rest_point_m: np.ndarray, particle_m: np.ndarray,
                now_ns: int) -> float:
         """The new speed (m/s) after one state: the particle at ``particle_m`` in the trap
         whose rest point is ``rest_point_m``."""
         raw = np.asarray(rest_point_m, float) - np.asarray(particle_m, float)
         lag = raw - self.reference_m
-        r = self.lag_ratio(lag)
+        r = self.cfg.lag_ratio(lag)
         w = self.cfg.smoothing
         self.ratio = r if self.ratio is None else w * r + (1 - w) * self.ratio
         self.peak_ratio = max(self.peak_ratio, self.ratio)

@@ -72,12 +72,12 @@ class ControllerConfig:
         "move_raise_every_s": (0.0, 10.0),
         "move_min_speed_m_s": (1e-7, 0.1),
         "move_track_gain": (0.0, 1.0),
+        "move_track_max_step_m": (0.0, 0.005),
+        "move_end_fixes": (0, 100),
         "learn_drive_max_height_m": (0.0, 0.05),
         "learn_unrest_s": (0.1, 60.0),
         "learn_drive_step": (0.1, 1.0),
         "learn_drive_min_scale": (0.05, 1.0),
-        "move_track_max_step_m": (0.0, 0.005),
-        "move_end_fixes": (0, 100),
         "move_arrive_m": (1e-6, 0.005),
         "move_timeout_s": (0.1, 600.0),
         "move_stale_s": (0.01, 10.0),
@@ -199,14 +199,14 @@ class ControllerConfig:
     move_raise_factor: float = 1.25
     move_raise_below: float = 0.6
     move_raise_every_s: float = 0.3
+    # the governor's floor; a lag that stays above the allowed while the speed sits there is
+    # not drag but a rest error along the path: it becomes the lag's new zero
+    move_min_speed_m_s: float = 2.0e-4
     # The rest error changes along a path (off the axis a particle rests 0.1-0.5 mm from where
     # the on-axis table aims): per state this fraction of the particle's offset across the path
     # (at most move_track_max_step_m) is added to the rest offset the next steps are aimed
     # with; at the end, at rest beside the target, it is re-aimed by what is left (at most
     # move_end_fixes times, each after the trap has settled learn_settle_s).
-    # the governor's floor; a lag that stays above the allowed while the speed sits there is
-    # not drag but a rest error along the path: it becomes the lag's new zero
-    move_min_speed_m_s: float = 2.0e-4
     move_track_gain: float = 0.2
     move_track_max_step_m: float = 5.0e-5
     move_end_fixes: int = 5

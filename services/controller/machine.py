@@ -701,7 +701,6 @@ class TrappingMachine:
         if c is None or trap is None:
             return
         p = np.asarray(st.position_m, float)
-        latency = Latency.of(self.estimate, self.rig)
         if st is not self.carry_seen:  # each state once (ticks repeat the last one)
             self.carry_seen = st
             c.observe(trap.trap_id, trap.rest_point_m, p, now_ns)
@@ -728,6 +727,7 @@ class TrappingMachine:
                                                 out)
                 c.placed_s_m[self.current.trap_id] = c.path.length_m
             return
+        latency = Latency.of(self.estimate, self.rig)
         age_s = max(0.0, (now_ns - (st.t_ns or now_ns)) * 1e-9)
         if age_s > self.cfg.move_stale_s:
             return  # not seen lately: the carrot waits (closed loop)
@@ -947,9 +947,7 @@ class TrappingMachine:
 
     def _outside_workspace_m(self, p: np.ndarray) -> float:
         """How far ``p`` (m) lies outside the rig's workspace box (0 inside)."""
-        lo = np.asarray(self.rig.workspace.min_m, float)
-        hi = np.asarray(self.rig.workspace.max_m, float)
-        return float(np.linalg.norm(np.maximum(np.maximum(lo - p, p - hi), 0.0)))
+        return float(np.linalg.norm(p - clamp_to_workspace(self.rig, p)[0]))
 
     def _servo(self, st: m.ParticleState, trap: PlacedTrap, now_ns: int, out: Output) -> None:
         """Hold servo for octahedral traps (see :func:`servo_target`)."""
