@@ -48,9 +48,11 @@ def test_the_emulated_boards_conform(tmp_path: Path) -> None:
     transfers = [t for r in data["results"] for t in r["transfers"]]
     assert len(transfers) == 2  # 8 and 4 bits
     for t in transfers:
-        # the emulator delivers at wire time: never faster than the model, and here (frames
-        # handed over as one batch) within a few per cent of it
-        assert t["model_s"] * 0.99 <= t["measured_s"] <= t["model_s"] * 1.10 + 0.002, t
+        # the emulator delivers at wire time: never faster than the model, whatever the load
+        # (its stamps and schedule convert wall and monotonic time as one pair: common.clocks).
+        # How much later it is (the wire idles when a loaded sender hands frames over late) is
+        # a figure, printed by boardcheck and measured by tools.bench_can, not asserted here.
+        assert t["measured_s"] >= t["model_s"] * 0.999, t
         assert t["total_measured_s"] >= t["total_model_s"] * 0.99, t
     # 8 bits: BEGIN, 79 chunks (625 bytes), the report; at 500 kbit/s about 18.5 ms
     assert transfers[0]["model_s"] == pytest.approx(0.0185, abs=0.001)

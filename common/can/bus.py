@@ -61,6 +61,7 @@ import can
 
 from common.can.frame import Frame
 from common.can.transfer import LinkError
+from common.clocks import mono_ns_of_wall_ns
 
 INTERFACES = ("socketcan", "pcan", "kvaser", "virtual", "remote")
 #: A bus stamp older than this is not taken as when the frame reached the wire (s): the
@@ -240,9 +241,10 @@ class BusLink:
     def _bus_time_ns(self, stamp_s: float) -> int:
         """A bus stamp (wall, s) on the monotonic clock; a stamp that cannot be the emulated
         bus's (in the future, or older than :data:`STAMP_MAX_AGE_S`) counts as arriving now."""
+        at_ns = mono_ns_of_wall_ns(round(stamp_s * 1e9))
         mono = time.monotonic_ns()
-        age_ns = round((time.time() - stamp_s) * 1e9)
-        return mono - age_ns if 0 <= age_ns < STAMP_MAX_AGE_S * 1e9 else mono - self._lag_ns
+        age_ns = mono - at_ns
+        return at_ns if 0 <= age_ns < STAMP_MAX_AGE_S * 1e9 else mono - self._lag_ns
 
     def sleep(self, seconds: float) -> None:
         """Wait; frames of an open :meth:`batch` leave first (the queue drains meanwhile).

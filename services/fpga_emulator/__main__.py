@@ -33,6 +33,7 @@ from common.can.emulator import ArrayEvent, EmulatorCore, Transmit, levels_check
 from common.can.faults import FaultConfig, FaultInjector
 from common.can.transfer import LinkError
 from common.can.wiretime import BusTiming
+from common.clocks import mono_of_wall_s, wall_minus_mono_ns, wall_of_mono_s
 from common.keys import Topic
 from common.rig import ConfigError
 from common.runtime import Service
@@ -133,7 +134,7 @@ class FpgaEmulator(Service):
                     self.core.receive(frame, self.arrival(stamp, now))
                 for out in self.core.advance(now):
                     if isinstance(out, Transmit):  # stamped when the wire delivered it
-                        self.link.send(out.frame, stamp_s=out.t_s + time.time() - time.monotonic())
+                        self.link.send(out.frame, stamp_s=wall_of_mono_s(out.t_s))
                         self.count("acks_tx")
                     else:
                         self.publish_state(out)
@@ -165,12 +166,13 @@ class FpgaEmulator(Service):
         """When a frame reached the bus, on the monotonic clock: the bus timestamp (the CAN
         server's, wall clock) when it is plausible, else the moment we read it. Using the
         bus's stamp keeps the emulator's own scheduling delays out of the wire timing."""
-        age = time.time() - stamp_s
-        return now_mono - age if 0.0 <= age < STAMP_MAX_AGE_S else now_mono
+        at = mono_of_wall_s(stamp_s)
+        age = time.monotonic() - at
+        return at if 0.0 <= age < STAMP_MAX_AGE_S else now_mono
 
     def publish_state(self, ev: ArrayEvent) -> None:
         """ArrayState for the simulator; commit time converted to the wall clock."""
-        commit_ns = time.time_ns() - round((time.monotonic() - ev.t_s) * 1e9)
+        commit_ns = round(ev.t_s * 1e9) + wall_minus_mono_ns()
         checksum = levels_checksum(ev.levels)
         with self._trap_lock:
             trap_id = self._trap_ids.get(checksum, 0)

@@ -53,6 +53,7 @@ from common.can import protocol as p
 from common.can.bus import BusConfig, BusLink, open_bus
 from common.can.transfer import Sender, SenderConfig, TransferResult, finish
 from common.can.wiretime import BusTiming
+from common.clocks import mono_ns_of_wall_ns, wall_minus_mono_ns
 from common.keys import Topic
 from common.rig import ConfigError
 from common.runtime import Service
@@ -100,7 +101,7 @@ Started = Generator[None, None, TransferResult] | TransferResult  # a transfer b
 def _arrival_mono_ns(item: Any) -> float:
     """When a work item arrived, on the monotonic clock (a switch-off: always due)."""
     if isinstance(item, tuple) and len(item) == 2 and isinstance(item[1], int):
-        return item[1] - (time.time_ns() - time.monotonic_ns())
+        return mono_ns_of_wall_ns(item[1])
     return float("-inf")
 
 
@@ -504,7 +505,7 @@ class Gateway(Service):
         assert self.sender is not None
         superseded = self._superseded_check()
         if holo.enabled:  # it may have waited for the last transfer: it starts after that one
-            since = rx_ns - (time.time_ns() - time.monotonic_ns())  # arrival, monotonic
+            since = mono_ns_of_wall_ns(rx_ns)  # arrival, monotonic
             res = self.sender.apply(np.asarray(holo.levels), holo.bits, True, superseded, since)
         else:
             res = self.sender.set_output(False)
@@ -517,7 +518,7 @@ class Gateway(Service):
 
     def report(self, res: TransferResult, holo: m.Hologram | None, rx_ns: int) -> None:
         """Publish ``Applied`` (stamps on the wall clock) and update counters and status."""
-        offset = time.time_ns() - time.monotonic_ns()
+        offset = wall_minus_mono_ns()
         wall = {k: v + offset for k, v in res.commit_acks_ns.items()}
         acks = {f"commit/{b}": t for b, t in sorted(wall.items())}
         acks.update({f"buffer/{b}": t + offset for b, t in sorted(res.buffer_acks_ns.items())})
