@@ -67,10 +67,14 @@ def test_a_held_particle_survives_each_failure_and_the_restart_takes_over() -> N
     # the operator's off with the hologram service dead: the gateway switches off at once
     r = by["off-without-hologram"]
     assert r.resumed and r.time_to_resume_s is not None and r.time_to_resume_s < 1.5, r
-    # no controller for good: the held trap is kept hold_max_s after the watchdog's 2 s,
-    # then switched off (the silence began at the last heartbeat, up to a beat period and
-    # the controller's scheduling before the kill: hence 1 s of slack below)
+    # no controller for good: the gateway's watchdog trips after 2 s of silence (which began at
+    # the last heartbeat, up to a beat period and the controller's scheduling before the kill:
+    # hence 1 s of slack below), keeps the held trap hold_max_s and then decides the off (on
+    # its 50-ms tick); the array is seen off once the switch-off has crossed the emulated bus
+    # and reached the simulator (how long that takes is the machine's load: not asserted)
     r = by["hold-expiry"]
     assert not r.array_stayed_on and "hold_max_s" in r.note, r
-    t_off = float(r.note.split("array off ")[1].split(" s")[0])
-    assert 2.0 + EXPIRY_HOLD_S - 1.0 <= t_off <= 2.0 + EXPIRY_HOLD_S + 3.0, r
+    assert r.watchdog_trip_s is not None and 1.0 <= r.watchdog_trip_s <= 3.5, r
+    assert r.watchdog_off_s is not None, r
+    assert EXPIRY_HOLD_S <= r.watchdog_off_s - r.watchdog_trip_s <= EXPIRY_HOLD_S + 1.0, r
+    assert r.array_off_s is not None and r.array_off_s >= r.watchdog_off_s - 0.1, r

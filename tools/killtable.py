@@ -74,6 +74,10 @@ class KillRecord:
     degraded_seen: list[str] = field(default_factory=list)  # what the controller reported
     states_seen: list[str] = field(default_factory=list)
     note: str = ""
+    # hold-expiry: the gateway's watchdog trip and its off decision, s after the kill
+    watchdog_trip_s: float | None = None
+    watchdog_off_s: float | None = None
+    array_off_s: float | None = None  # the array seen off (SimTruth), s after the kill
 
 
 class FailoverSystem(System):
@@ -448,6 +452,10 @@ def off_case(system: FailoverSystem) -> KillRecord:
                               "controller's idle)" if dt is not None else "NOT seen")))
 
 
+def _s(seconds: float | None) -> str:
+    return "-" if seconds is None else f"{seconds:.2f} s"
+
+
 def expiry_case(system: FailoverSystem, resume_s: float) -> KillRecord:
     """The controller gone for good during a hold: the gateway keeps the held trap for
     watchdog.hold_max_s after timeout_s of silence, then switches it off; restarted, the
@@ -462,7 +470,12 @@ def expiry_case(system: FailoverSystem, resume_s: float) -> KillRecord:
                      limit_s + 15.0)
     truths = [t for t in system.truths_since(t_kill) if not t.array_enabled]
     dt = (truths[0].t_ns - t_kill) * 1e-9 if off and truths else None
-    reason = system.rig.status("gateway").details["watchdog"]["reason"]
+    wd = system.rig.status("gateway").details["watchdog"]
+    reason = wd["reason"]
+    # the gateway's own decisions (its tick: the safety logic), then the array's off (the CAN
+    # transfer of the switch-off, the emulator, the simulator: a figure of the machine's load)
+    trip_s = (wd["tripped_ns"] - t_kill) * 1e-9 if wd.get("tripped_ns") else None
+    decided_s = (wd["off_ns"] - t_kill) * 1e-9 if wd.get("off_ns") else None
     restart_s = system.restart("controller")
     t_alive = time.monotonic()
     ok = wait_until(lambda: (s := system.state()) is not None and s.t_ns > t_kill
@@ -475,7 +488,9 @@ def expiry_case(system: FailoverSystem, resume_s: float) -> KillRecord:
         trap_before=st.trap_id, trap_after=after.trap_id if after else 0,
         states_seen=[after.state if after else ""],
         note=(f"array off {dt:.2f} s after the kill (hold_max_s {limit_s:.1f} s after the "
-              f"watchdog's timeout): {reason}" if dt is not None else "array NOT switched off"))
+              f"watchdog's timeout; tripped at {_s(trip_s)}, off decided at {_s(decided_s)}): "
+              f"{reason}" if dt is not None else "array NOT switched off"),
+        watchdog_trip_s=trip_s, watchdog_off_s=decided_s, array_off_s=dt)
 
 
 def loadavg() -> list[float]:

@@ -217,6 +217,7 @@ class Gateway(Service):
         self.work = _Work(on_drop=lambda: self.count("dropped_stale.phases"))
         self._arrivals = 0
         self._arrival_lock = threading.Lock()
+        self._committed_lock = threading.Lock()  # a commit and a restart's sync set `committed`
         self.last_activity = time.monotonic()
         self.watchdog_tripped = False
         self.watchdog_armed = False  # armed by the first hologram or heartbeat
@@ -229,7 +230,10 @@ class Gateway(Service):
         self.wd_mode = ""  # "", "holding" (a held trap kept), "off", "hold", "idle"
         self.wd_reason = ""
         self.wd_hold_until = 0.0  # monotonic s
+        self.wd_tripped_ns = 0  # wall clock: when the watchdog last tripped (status)
+        self.wd_off_ns = 0  # and when it last decided to switch the array off
         self._next_sync = 0.0
+        self._sync_thread: threading.Thread | None = None
         self.syncs = 0
         self.last_tx = time.monotonic()  # the last frame this gateway put on the bus
         self._connect()  # before liveliness: "alive" means on the bus (or retrying, see status)
@@ -353,11 +357,13 @@ class Gateway(Service):
                                   "a controller: array off")
                 self.error(f"watchdog: {self.wd_reason}", counter="watchdog")
                 self.count("watchdog_hold_expired")
+                self.wd_off_ns = time.time_ns()
                 self.work.put(_OFF)
             return
         if silent < wd.timeout_s:
             return
         self.watchdog_tripped = True
+        self.wd_tripped_ns = time.time_ns()
         self.count("watchdog_trips")
         held = self.particle_held()
         if held and wd.hold_max_s > 0:
@@ -377,34 +383,48 @@ class Gateway(Service):
         self.error(f"watchdog: {self.wd_reason}", counter="watchdog")
         # off when this gateway committed something, or does not know (it restarted)
         if self.wd_mode == "off" and (self.committed_any or self.committed is None):
+            self.wd_off_ns = time.time_ns()
             self.work.put(_OFF)
 
     def _sync_committed(self) -> None:
         """A restarted gateway does not know what the boards drive: once the controller says
-        it holds a trap, ask its status (``details.applied``); retried every 2 s."""
+        it holds a trap, ask its status (``details.applied``); retried every 2 s. The query
+        runs on a thread of its own: a controller that is gone answers nothing, and the
+        watchdog on this tick must not wait the query's timeout for it."""
         wd = self.cfg.watchdog
         last = self.controller_last
         if (self.committed is not None or last.get("state") not in (*HELD_STATES, "manual")
-                or wd.sync_query_timeout_s <= 0 or time.monotonic() < self._next_sync):
+                or wd.sync_query_timeout_s <= 0 or time.monotonic() < self._next_sync
+                or (self._sync_thread is not None and self._sync_thread.is_alive())):
             return
         self._next_sync = time.monotonic() + 2.0
+        self._sync_thread = threading.Thread(target=self._query_committed, daemon=True,
+                                             name="gateway-sync")
+        self._sync_thread.start()
+
+    def _query_committed(self) -> None:
+        """The controller's ``details.applied`` as what the boards drive (see above)."""
         for reply in get_replies(self.session, self.keys.status("controller"),
-                                 wd.sync_query_timeout_s):
+                                 self.cfg.watchdog.sync_query_timeout_s):
             if reply.ok is None:
                 continue
             try:
                 st = m.decode(reply.ok.payload.to_bytes(), reply.ok.encoding, m.Status)
                 applied = st.details["applied"] if isinstance(st.details, dict) else None
-                if self.committed is None and isinstance(applied, dict):
-                    self.committed = {
-                        "trap_id": int(applied["trap_id"]), "kind": str(applied["kind"]),
-                        "position_m": [float(v) for v in applied["position_m"]],
-                        "enabled": applied["kind"] != "off", "t_commit_ns": 0,
-                        "source": "controller status (the gateway restarted)"}
+                if not isinstance(applied, dict):
+                    return
+                learned = {
+                    "trap_id": int(applied["trap_id"]), "kind": str(applied["kind"]),
+                    "position_m": [float(v) for v in applied["position_m"]],
+                    "enabled": applied["kind"] != "off", "t_commit_ns": 0,
+                    "source": "controller status (the gateway restarted)"}
+                with self._committed_lock:  # a commit meanwhile knows better
+                    if self.committed is not None:
+                        return
+                    self.committed = learned
                     self.committed_any = True
                     self.syncs += 1
-                    self.log.info("committed trap learned from the controller: %s",
-                                  self.committed)
+                self.log.info("committed trap learned from the controller: %s", learned)
             except (m.MessageError, KeyError, TypeError, ValueError) as exc:
                 self.error(f"controller status refused: {exc}", counter="refused")
             return
@@ -535,16 +555,18 @@ class Gateway(Service):
         self.last_tx = time.monotonic()
         if res.ok:
             self.count("applied")
-            self.committed_any = self.committed_any or res.enabled
-            if res.enabled and holo is not None:
-                self.committed = {"trap_id": holo.trap_id, "kind": holo.kind,
-                                  "position_m": np.asarray(holo.position_m).tolist(),
-                                  "enabled": True, "t_commit_ns": t_commit, "source": "commit"}
-            elif not res.enabled:
-                self.committed = {**(self.committed or {"trap_id": 0, "kind": "off",
-                                                        "position_m": [0.0, 0.0, 0.0]}),
-                                  "enabled": False, "t_commit_ns": t_commit,
-                                  "source": "output off"}
+            with self._committed_lock:
+                self.committed_any = self.committed_any or res.enabled
+                if res.enabled and holo is not None:
+                    self.committed = {"trap_id": holo.trap_id, "kind": holo.kind,
+                                      "position_m": np.asarray(holo.position_m).tolist(),
+                                      "enabled": True, "t_commit_ns": t_commit,
+                                      "source": "commit"}
+                elif not res.enabled:
+                    self.committed = {**(self.committed or {"trap_id": 0, "kind": "off",
+                                                            "position_m": [0.0, 0.0, 0.0]}),
+                                      "enabled": False, "t_commit_ns": t_commit,
+                                      "source": "output off"}
         elif res.superseded:
             self.count("superseded")
         else:
@@ -577,7 +599,9 @@ class Gateway(Service):
                          "hold_max_s": self.cfg.watchdog.hold_max_s,
                          "hold_left_s": max(0.0, self.wd_hold_until - time.monotonic())
                          if self.wd_mode == "holding" else None,
-                         "held": self.particle_held()},
+                         "held": self.particle_held(),
+                         # wall-clock ns of the last trip and of the last off it decided
+                         "tripped_ns": self.wd_tripped_ns, "off_ns": self.wd_off_ns},
             "committed": self.committed,
             "controller": self.controller_last,
             "syncs": self.syncs,
