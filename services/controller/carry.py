@@ -39,12 +39,14 @@ carry's rest offset, so it is not counted as lag) is weighed against an ellipsoi
 lag, δ_lat sideways and δ_ax along z: r = |(e_x, e_y)| / δ_lat ⊕ e_z / δ_ax (e is sampled at
 random phases of the trap's steps, so it holds the staircase's share of the lag too; the
 particle's largest distance from the trap is about v τ + one step, hence no step longer than
-the allowed lag along it). r is smoothed over states; above 1 the speed drops at
-once by 1/r (at least × 0.6), below ``raise_below`` it rises by ``raise_factor`` at most once
-per ``raise_every_s`` (a little longer than the lag's response, τ + t_dip + t_trans ≈ 0.2 s),
-never above the step limit or the cap. A lag that stays too large while the speed sits at its
-floor is not drag (v τ ≈ 0 there) but where the particle rests along the path, ahead of or
-behind the aim: after ``rebase_after`` such states it becomes the lag's zero. δ_lat is a
+the allowed lag along it). r is smoothed over states; above 1 the speed drops at once by 1/r
+(at least × 0.6), below ``raise_below`` it rises at most once per ``raise_every_s`` (a little
+longer than the lag's response, τ + t_dip + t_trans ≈ 0.2 s) to where the lag would be
+``raise_below`` of the allowed: the lag is ∝ v (v τ, and the staircase's v T / 2), so ×
+raise_below / r, at most × ``raise_factor``; never above the step limit (one step per applied
+hologram, measured while carrying) or the cap. A lag that stays too large while the speed sits
+at its floor is not drag (v τ ≈ 0 there) but where the particle rests along the path, ahead of
+or behind the aim: after ``rebase_after`` such states it becomes the lag's zero. δ_lat is a
 fraction of the beam's focal spot: the first null of a square aperture D at depth z is λ z / D
 from the axis (Goodman, *Introduction to Fourier Optics*, §4.4: the sinc of the aperture's
 transform), and the restoring force of a focus or a vortex's core wall peaks inside it; along z
@@ -170,6 +172,10 @@ class Governor:
     peak_ratio: float = 0.0
     at_floor: int = 0  # consecutive states at the floor with the lag too large
     rebases: int = 0
+    # per state: (s since the first, speed m/s, lag ratio, lag m (3)); the last HISTORY
+    history: list[tuple[float, ...]] = field(default_factory=list)
+    t0_ns: int = 0
+    HISTORY = 600
 
     def update(self, speed_m_s: float, rest_point_m: np.ndarray, particle_m: np.ndarray,
                now_ns: int) -> float:
@@ -181,6 +187,15 @@ class Governor:
         w = self.cfg.smoothing
         self.ratio = r if self.ratio is None else w * r + (1 - w) * self.ratio
         self.peak_ratio = max(self.peak_ratio, self.ratio)
+        speed_m_s = self._update(speed_m_s, raw, now_ns)
+        if not self.history:
+            self.t0_ns = now_ns
+        self.history.append((round((now_ns - self.t0_ns) * 1e-9, 3), speed_m_s, r,
+                             *(float(v) for v in lag)))
+        del self.history[:-self.HISTORY]
+        return speed_m_s
+
+    def _update(self, speed_m_s: float, raw: np.ndarray, now_ns: int) -> float:
         if self.ratio > 1.0 and speed_m_s <= self.cfg.min_speed_m_s * 1.0001:
             # cut to the floor and still too far: not drag (v τ is ~0 here) but where the
             # particle rests along the path; it becomes the lag's zero
@@ -197,9 +212,13 @@ class Governor:
             return max(self.cfg.min_speed_m_s, speed_m_s * max(0.6, 1.0 / self.ratio))
         if (self.ratio < self.cfg.raise_below and speed_m_s < self.max_speed_m_s
                 and (now_ns - self.raised_ns) * 1e-9 >= self.cfg.raise_every_s):
+            # the lag is ∝ v (drag lag v τ and the staircase's share v T / 2): the speed that
+            # makes it raise_below of the allowed is v × raise_below / ratio, at most
+            # raise_factor × v in one raise (the ratio's noise at low speed)
             self.raised_ns = now_ns
             self.raises += 1
-            return min(self.max_speed_m_s, speed_m_s * self.cfg.raise_factor)
+            factor = min(self.cfg.raise_factor, self.cfg.raise_below / max(self.ratio, 1e-6))
+            return min(self.max_speed_m_s, speed_m_s * factor)
         return speed_m_s
 
 
@@ -267,6 +286,7 @@ class CarryConfig:
     replan_slowdown: float
     max_replans: int
     arrive_m: float
+    max_speed_m_s: float | None = None  # the configured and commanded cap
 
 
 @dataclass
@@ -284,6 +304,32 @@ class Carrier:
     governor: Governor | None = None  # beam traps: the speed follows the measured lag
     placed_s_m: dict[int, float] = field(default_factory=dict)  # trap id → its arc length
     end_fixes: int = 0  # re-aims at the target after the carrot reached it
+    s_applied_m: float = 0.0  # arc length of the last applied trap of this carry
+    applied_id: int = -1  # its id
+    transfer_s: float | None = None  # smoothed time a hologram of this carry took to apply
+    ceiling_scale: float = 1.0  # what the re-plans left of the governor's ceiling
+
+    def applied(self, trap_id: int, t_tx_start_ns: int, t_commit_ns: int) -> None:
+        """A trap of this carry reached the array (its transfer began at ``t_tx_start_ns``,
+        committed at ``t_commit_ns``). The carrot runs at most one step ahead of it, so no
+        applied step is longer than ``max_step_m`` whatever the transfers take; and the
+        governor's ceiling is one step per transfer (the holograms go back to back while
+        carrying: the gateway keeps only the newest), so its speed cannot wind up beyond what
+        the array can follow."""
+        if trap_id not in self.placed_s_m or trap_id <= self.applied_id:
+            return
+        self.applied_id, self.s_applied_m = trap_id, self.placed_s_m[trap_id]
+        took = (t_commit_ns - t_tx_start_ns) * 1e-9
+        if not 0.0 < took < 10.0:
+            return
+        self.transfer_s = took if self.transfer_s is None else 0.7 * self.transfer_s + 0.3 * took
+        if self.governor is not None:
+            self.governor.max_speed_m_s = (self.ceiling_scale * self.cfg.max_step_m
+                                           / self.transfer_s)
+            if self.cfg.max_speed_m_s is not None:
+                self.governor.max_speed_m_s = min(self.governor.max_speed_m_s,
+                                                  self.cfg.max_speed_m_s)
+            self.speed_m_s = min(self.speed_m_s, self.governor.max_speed_m_s)
 
     def observe(self, trap_id: int, rest_point_m: np.ndarray, particle_m: np.ndarray,
                 now_ns: int) -> None:
@@ -310,7 +356,9 @@ class Carrier:
         self.speed_m_s *= self.cfg.replan_slowdown
         if self.governor is not None:  # what lagged sideways once may again: a lower ceiling
             self.governor.max_speed_m_s *= self.cfg.replan_slowdown
+        self.ceiling_scale *= self.cfg.replan_slowdown
         self.placed_s_m.clear()  # arc lengths of the old path
+        self.s_applied_m, self.applied_id = 0.0, -1  # the new path starts at the particle
         self.s_cmd_m, self.t_cmd_ns = 0.0, now_ns
         self.replans += 1
 
@@ -331,7 +379,8 @@ class Carrier:
         # latency_s old; one step more than that is as far as the carrot may run ahead
         lead = 2 * self.cfg.max_step_m + self.cfg.allowed_lag_m + self.speed_m_s * latency_s
         s_new = min(self.s_cmd_m + self.speed_m_s * dt, s_p + lead,
-                    self.s_cmd_m + self.cfg.max_step_m, self.path.length_m)
+                    self.s_cmd_m + self.cfg.max_step_m, self.s_applied_m + self.cfg.max_step_m,
+                    self.path.length_m)
         if s_new <= self.s_cmd_m:
             return "wait", None
         reach_end = s_new >= self.path.length_m - 1e-9

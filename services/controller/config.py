@@ -196,7 +196,7 @@ class ControllerConfig:
     move_governor: bool = True
     move_lag_lateral_fraction: float = 0.35
     move_lag_axial_m: float = 6.0e-4
-    move_raise_factor: float = 1.25
+    move_raise_factor: float = 2.0
     move_raise_below: float = 0.6
     move_raise_every_s: float = 0.3
     # the governor's floor; a lag that stays above the allowed while the speed sits there is

@@ -658,7 +658,8 @@ class TrappingMachine:
             max_step_m=step, min_step_m=self.cfg.move_min_step_m,
             replan_lag_m=self.cfg.move_replan_lag_m, allowed_lag_m=self.cfg.move_allowed_lag_m,
             replan_slowdown=self.cfg.move_replan_slowdown,
-            max_replans=self.cfg.move_max_replans, arrive_m=self.cfg.move_arrive_m),
+            max_replans=self.cfg.move_max_replans, arrive_m=self.cfg.move_arrive_m,
+            max_speed_m_s=cap),
             started_ns=now_ns, t_cmd_ns=now_ns, governor=governor)
         self.move_limit = lim
         self._go(MOVING, f"moving {_mm(path.length_m)} to {_mm(path.points[-1])} via "
@@ -692,7 +693,9 @@ class TrappingMachine:
         return {"governor": {"final_speed_m_s": c.speed_m_s, "raises": g.raises,
                              "cuts": g.cuts, "rebases": g.rebases,
                              "peak_lag_ratio": g.peak_ratio,
-                             "lag_ratio": g.ratio}}
+                             "lag_ratio": g.ratio,
+                             # per state: t s, speed m/s, lag ratio, lag x, y, z m
+                             "history": [list(h) for h in g.history]}}
 
     def _carry(self, st: m.ParticleState, now_ns: int, out: Output) -> None:
         """One step of the move in progress (on a stereo state or a tick)."""
@@ -996,6 +999,8 @@ class TrappingMachine:
         trap = self.commanded.get(ev.trap_id)
         if trap is not None:
             self.applied = trap
+            if self.carrier is not None:
+                self.carrier.applied(ev.trap_id, ev.t_tx_start_ns, ev.t_commit_ns)
             self.learn_ready_ns = now_ns + round(self.cfg.learn_settle_s * 1e9)
             self.learn_buf = []
         return out
