@@ -50,6 +50,7 @@ from common.acoustics.traps import (
     drive_params,
     level_carrier_rad,
     level_lobe_angle_rad,
+    synthesize_levels,
 )
 from common.rig import load_rig
 from services.controller.config import ControllerConfig
@@ -200,8 +201,9 @@ def test_hologram_places_the_driven_focus_below_the_target() -> None:
     assert centre is not None and 1.2e-3 < target[2] - centre[2] < 3.5e-3
     assert np.allclose(centre, RestCompensator(PW_RIG, GEOM).centre_for_rest(
         "focus", PDMS, target, params=prm))
-    expect = quantise(synthesize("focus", GEOM, centre, drive_params(
-        "focus", GEOM, centre, prm, A)), holo.bits)
+    # the driven focus's levels: its carrier in whole phase steps (tests/test_acoustics_levelled)
+    expect = synthesize_levels("focus", GEOM, centre, drive_params(
+        "focus", GEOM, centre, prm, A), holo.bits)
     assert np.array_equal(holo.levels, GEOM.as_grid(expect))
     with pytest.raises(CommandRefusedError, match=r"parameter 'level' = 2"):
         b.build(m.TrapCommand(trap_id=2, kind="focus", position_m=target, params={"level": 2}))

@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 from common import messages as m
-from common.acoustics import ArrayGeometry, dequantise, synthesize
+from common.acoustics import ArrayGeometry, dequantise, pressure, synthesize
 from common.keys import Topic
 from common.rig import load_rig
 from services.hologram.core import CommandRefusedError, HologramBuilder
@@ -44,6 +44,25 @@ def test_builder_quantises_the_synthesised_phases(kind: str) -> None:
         expected = synthesize(kind, ArrayGeometry.from_rig(RIG), CENTRE)
         err = np.angle(np.exp(1j * (dequantise(holo.levels.ravel(), holo.bits) - expected)))
         assert np.max(np.abs(err)) <= math.pi / 2**holo.bits + 1e-9
+
+
+def test_a_command_may_ask_for_a_coarser_depth() -> None:
+    """``phase_bits``: the hologram at that depth (the levels fit it, ``bits`` says it), the
+    drive level kept (the levelled quantiser); deeper than the service's, or not a whole
+    number, is refused with the field and the value."""
+    builder = HologramBuilder(RIG)
+    holo = builder.build(command(11, "focus", level=0.3, phase_bits=5))
+    assert holo.bits == 5 and int(holo.levels.max()) < 32
+    geom = ArrayGeometry.from_rig(RIG)
+    p5 = abs(pressure(geom, dequantise(holo.levels.ravel(), 5), CENTRE[None, :],
+                      RIG.array.source_pa_m)[0])
+    full = abs(pressure(geom, synthesize("focus", geom, CENTRE), CENTRE[None, :],
+                        RIG.array.source_pa_m)[0])
+    assert p5 / full == pytest.approx(0.3, rel=0.03)
+    assert builder.build(command(12, "focus")).bits == RIG.array.phase_bits  # back to its own
+    for bad in (9, 0, 4.5):
+        with pytest.raises(CommandRefusedError, match=rf"'phase_bits' = {bad!r}: must be a whole"):
+            builder.build(command(13, "focus", phase_bits=bad))
 
 
 def test_builder_off_and_refusals() -> None:

@@ -68,9 +68,10 @@ def test_path_projection_and_arc_length():
     assert s == pytest.approx(0.5e-3) and d == pytest.approx(0.2e-3)
 
 
-def held_machine(material: str = "positive") -> tuple[TrappingMachine, m.TrapCommand, int]:
+def held_machine(material: str = "positive", **overrides
+                 ) -> tuple[TrappingMachine, m.TrapCommand, int]:
     """A machine holding a particle at its applied trap; returns it, the trap, next trigger."""
-    mc = machine(confirm_s=0.2)
+    mc = machine(confirm_s=0.2, **overrides)
     arm(mc, material)
     (cmd,) = acquire(mc)
     apply(mc, cmd, now(3))
@@ -309,10 +310,9 @@ def test_the_governor_weighs_the_lag_against_an_ellipsoid_and_rises_only_when_it
     d45 = np.array([1.0, 0.0, -1.0]) / math.sqrt(2)
     assert gc.lag_ratio(gc.allowed_along(d45) * d45) == pytest.approx(1.0)
     z = np.zeros(3)
-    # small lag: one raise per raise_every_s (by raise_below / r, at most raise_factor),
-    # never above the ceiling
+    # small lag: one raise per raise_every_s, never above the ceiling
     v = g.update(1e-3, z, z, now_ns=T0 + 3 * 10**8)
-    assert v == pytest.approx(1.4e-3)  # r = 0: the largest raise
+    assert v == pytest.approx(1.4e-3)
     assert g.update(v, z, z, now_ns=T0 + 4 * 10**8) == v  # too soon
     v = 2.9e-3
     assert g.update(v, z, z, now_ns=T0 + 6 * 10**8) == pytest.approx(3e-3)
@@ -345,8 +345,7 @@ def test_the_governor_raises_a_stiffly_held_carry_to_the_step_limit():
     # sideways no step is longer than the allowed lateral lag (0.18 mm at z = 40 mm)
     step_limit = mc_cfg_governor(float(target[2])).lateral_lag_m / RIG.timing.t_trans_default_s
     assert 0.9 * step_limit <= gov["final_speed_m_s"] <= step_limit + 1e-12
-    # each raise goes to where the lag would be raise_below of the allowed (at most × 2)
-    assert gov["cuts"] == 0 and gov["raises"] >= 2
+    assert gov["cuts"] == 0 and gov["raises"] >= 4
     assert gov["history"] and all(len(h) == 6 for h in gov["history"])
     assert mc.last_move["duration_s"] < 0.5 * 0.010 / design  # at the design speed: 14 s
 
@@ -452,21 +451,6 @@ def test_a_lag_that_persists_at_the_floor_speed_is_taken_as_a_rest_error():
     assert g.update(v, aim, seen, T0 + 50 * FRAME_NS) > v  # zero lag now: it rises
 
 
-def test_a_raise_goes_to_where_the_lag_would_be_raise_below_of_the_allowed():
-    """The lag is ∝ v (v τ and the staircase's v T / 2): at r = 0.35 with raise_below 0.7 the
-    speed doubles would make r = 0.7; at r = 0.5, × 1.4; at r = 0.1 the raise stops at
-    raise_factor (the ratio's noise at low speed)."""
-    from services.controller.carry import Governor, GovernorConfig
-
-    gc = GovernorConfig(lateral_lag_m=2e-4, axial_lag_m=6e-4, raise_factor=3.0,
-                        raise_below=0.7, raise_every_s=0.3, min_speed_m_s=2e-4, smoothing=1.0)
-    for r, factor in ((0.35, 2.0), (0.5, 1.4), (0.1, 3.0)):
-        g = Governor(gc, max_speed_m_s=1.0, reference_m=np.zeros(3))
-        lag = np.array([r * 2e-4, 0.0, 0.0])
-        assert g.update(1e-3, lag, np.zeros(3), T0 + 10**9) == pytest.approx(1e-3 * factor)
-        assert g.history[-1][2] == pytest.approx(r)
-
-
 def test_the_carrot_runs_at_most_one_step_ahead_of_the_applied_trap():
     """Transfers slower than the speed assumed (a loaded machine): the carrot waits for the
     applied trap, so no applied step is longer than max_step; and the governor's ceiling
@@ -500,3 +484,22 @@ def test_the_carrot_runs_at_most_one_step_ahead_of_the_applied_trap():
     c.applied(100, T0, T0 + 10**6)
     assert c.s_applied_m == pytest.approx(cfg.max_step_m)
     assert gov.max_speed_m_s == pytest.approx(1e-3)
+
+
+def test_a_carry_with_move_phase_bits_sends_coarser_holograms_then_holds_at_full_depth():
+    mc, cmd, tid = held_machine("positive", move_phase_bits=5)
+    assert "phase_bits" not in cmd.params  # the hold before: the service's own depth
+    start = cmd.position_m
+    move(mc, start + np.array([0.0, 0.0, -0.004]), now(tid))
+    _, traps = run_move(mc, start, tid)
+    assert mc.state == HOLDING and "arrived" in mc.reason
+    *carried, last = traps
+    assert carried and all(t.params.get("phase_bits") == 5 for t in carried)
+    # arrived: the same trap again, at full depth
+    assert "phase_bits" not in last.params
+    np.testing.assert_allclose(last.position_m, carried[-1].position_m)
+    # by default a carry keeps the service's depth
+    mc, cmd, tid = held_machine("positive")
+    move(mc, start + np.array([0.0, 0.0, -0.004]), now(tid))
+    _, traps = run_move(mc, start, tid)
+    assert traps and not any("phase_bits" in t.params for t in traps)

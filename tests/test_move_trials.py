@@ -27,8 +27,8 @@ def carry(system: System, scenario: str, target_m: np.ndarray, first_seed: int) 
     records = []
     for k in range(3):
         rec = run_trial(system, k + 1, first_seed + k, contrast, label, diameter, "",
-                        hold_s=1.0, timeout_s=20.0, move_to_m=target_m, move_hold_s=1.0,
-                        move_timeout_s=20.0)
+                        hold_s=2.0, timeout_s=20.0, move_to_m=target_m, move_hold_s=1.0,
+                        move_timeout_s=40.0)
         records.append(rec)
         if rec.trapped:
             break
@@ -42,9 +42,10 @@ def carry(system: System, scenario: str, target_m: np.ndarray, first_seed: int) 
     # the speed is limited: 10 mm is not done in a single jump
     assert r.move_time_s > r.move_distance_m / ControllerConfig().move_max_speed_m_s
     # near the path: 0.1 mm RMS on an idle machine (tools.trials, docs/results.md); on a loaded
-    # one frames are dropped and the loop sees the particle late (0.73 mm once in a CI run of
-    # PDMS 700 µm): what is asserted is that it followed the path, not how closely
-    assert r.path_error_rms_m is not None and r.path_error_rms_m < 1.5e-3
+    # one frames are dropped and the loop sees the particle late (PDMS 700 µm: 0.73 mm in a CI
+    # run, 1.1-1.8 mm and 17-27 s beside two busy loops on 2 cores): what is asserted is that
+    # it followed the path, not how closely (held 2 s first: a fresh catch still settles)
+    assert r.path_error_rms_m is not None and r.path_error_rms_m < 3e-3
     assert r.move_final_deviation_m is not None and r.move_final_deviation_m < 5e-4
     status = system.rig.status("controller")
     assert status.details["last_move"]["kept"] is True

@@ -60,6 +60,7 @@ import numpy as np
 from common.acoustics.fastmath import atan2_fast, wrap_phase
 from common.acoustics.field import pressure
 from common.acoustics.geometry import ArrayGeometry
+from common.acoustics.quantise import quantise
 from common.acoustics.solver import iterative_backpropagation
 
 TWO_PI = 2.0 * math.pi
@@ -247,6 +248,64 @@ def apply_level(geom: ArrayGeometry, phases: np.ndarray, level: float) -> np.nda
     if level >= 1.0:
         return wrap_phase(phases)
     return wrap_phase(phases + checkerboard(geom) * level_carrier_rad(level))
+
+
+#: the R2 low-discrepancy sequence's steps (1/g, 1/g², g the plastic number, the real root of
+#: g³ = g + 1): frac(½ + ix/g + iy/g²) spreads any density of chosen elements evenly over the
+#: grid, without the regular period a threshold on a Bayer matrix or a 1-D diffusion leaves
+#: (a period of a few pitches would be a grating, with lobes a few degrees off the trap)
+_PLASTIC = 1.324717957244746
+R2_STEPS = (1.0 / _PLASTIC, 1.0 / _PLASTIC**2)
+
+
+@lru_cache(maxsize=8)
+def _r2_mask(nx: int, ny: int) -> np.ndarray:
+    ix, iy = np.meshgrid(np.arange(nx), np.arange(ny), indexing="xy")
+    m = np.mod(0.5 + ix * R2_STEPS[0] + iy * R2_STEPS[1], 1.0).ravel()
+    m.setflags(write=False)
+    return m
+
+
+def levelled_levels(geom: ArrayGeometry, phases: np.ndarray, level: float, bits: int
+                    ) -> np.ndarray:
+    """The hologram's levels (uint16, element order, ``bits`` deep) of a trap whose full-level
+    phases are ``phases`` (rad) at drive ``level``, the carrier's swing in whole phase steps.
+
+    Why not ``quantise(apply_level(...))``: the planned partial-wave traps are driven far
+    below full level (the 53-kPa focus at level 0.04, δ = 87.7°), where the trap's pressure
+    cos δ is the small difference of two large swings, and rounding φ_i ± δ to 22.5° (4 bits)
+    changes it element by element with φ_i: in the twin that focus rested PDMS 700 µm 0.58
+    mm lower and 24 % stiffer sideways at 4 bits than at 8. Here φ_i is rounded to its level
+    q_i and each element gets a swing of k_lo or k_lo + 1 whole steps (Δ = 2π / 2^bits, k_lo Δ
+    ≤ arccos(c) < (k_lo + 1) Δ) such that the mean of cos(k_i Δ) is c = level / sinc(Δ/2): the
+    larger swing on the fraction f = (cos k_lo Δ − c) / (cos k_lo Δ − cos (k_lo+1) Δ) of the
+    elements where the R2 mask is below f (an even spread, :data:`R2_STEPS`). The element's
+    phasor is e^{i q_i Δ}(cos k_iΔ + i s_i sin k_iΔ): the trap's apodisation cos k_iΔ averages
+    to c over any few elements, and the rounding of φ_i itself (uniform in ±Δ/2, mean phasor
+    sinc(Δ/2): 0.987 at 4 bits) is made up by c. At level 1 this is ``quantise``."""
+    bits = int(bits)
+    n = 1 << bits
+    q = quantise(phases, bits).astype(np.int64)
+    if level >= 1.0 or n < 4:
+        return q.astype(np.uint16)
+    step = 2.0 * math.pi / n
+    c = min(1.0, float(level) / (math.sin(step / 2) / (step / 2)))
+    k_lo = min(n // 4 - 1, int(math.acos(c) / step))
+    c_lo, c_hi = math.cos(k_lo * step), math.cos((k_lo + 1) * step)
+    f = (c_lo - c) / (c_lo - c_hi)
+    k = k_lo + (_r2_mask(geom.nx, geom.ny) < f)
+    s = checkerboard(geom).astype(np.int64)
+    return np.mod(q + s * k, n).astype(np.uint16)
+
+
+def synthesize_levels(kind: str, geom: ArrayGeometry,
+                      position_m: np.ndarray | list[float] | tuple[float, ...],
+                      params: dict[str, Any] | None, bits: int) -> np.ndarray:
+    """:func:`synthesize` as the boards' levels (uint16, element order, ``bits`` deep), the
+    drive level's carrier in whole phase steps (:func:`levelled_levels`)."""
+    prm = {} if params is None else dict(params)
+    level = check_level(kind, prm.pop(LEVEL_PARAM)) if LEVEL_PARAM in prm else 1.0
+    return levelled_levels(geom, synthesize(kind, geom, position_m, prm), level, bits)
 
 
 PRESSURE_PARAM = "pressure_pa"  # a focus's drive as a focal pressure (module doc)

@@ -40,18 +40,19 @@ lag, δ_lat sideways and δ_ax along z: r = |(e_x, e_y)| / δ_lat ⊕ e_z / δ_a
 random phases of the trap's steps, so it holds the staircase's share of the lag too; the
 particle's largest distance from the trap is about v τ + one step, hence no step longer than
 the allowed lag along it). r is smoothed over states; above 1 the speed drops at once by 1/r
-(at least × 0.6), below ``raise_below`` it rises at most once per ``raise_every_s`` (a little
-longer than the lag's response, τ + t_dip + t_trans ≈ 0.2 s) to where the lag would be
-``raise_below`` of the allowed: the lag is ∝ v (v τ, and the staircase's v T / 2), so ×
-raise_below / r, at most × ``raise_factor``; never above the step limit (one step per applied
-hologram, measured while carrying) or the cap. A lag that stays too large while the speed sits
-at its floor is not drag (v τ ≈ 0 there) but where the particle rests along the path, ahead of
-or behind the aim: after ``rebase_after`` such states it becomes the lag's zero. δ_lat is a
-fraction of the beam's focal spot: the first null of a square aperture D at depth z is λ z / D
-from the axis (Goodman, *Introduction to Fourier Optics*, §4.4: the sinc of the aperture's
-transform), and the restoring force of a focus or a vortex's core wall peaks inside it; along z
-a beam trap's well is the focal depth, several mm, so δ_ax is a length of its own. (The
-octahedron, a cage λ/2 across, keeps its design speed.)
+(at least × 0.6), below ``raise_below`` it rises by ``raise_factor`` at most once per
+``raise_every_s`` (a little longer than the lag's response, τ + t_dip + t_trans ≈ 0.2 s), never
+above the step limit (one step per applied hologram, measured while carrying) or the cap. (A
+raise to where the lag would be ``raise_below`` of the allowed, v × raise_below / r since the
+lag is ∝ v, was tried: the ratio is noisy, the staircase's share and a lateral oscillation of ±
+0.16 mm at 2.9 mm/s, so it reached the ceiling no sooner.) A lag that stays too large while the
+speed sits at its floor is not drag (v τ ≈ 0 there) but where the particle rests along the
+path, ahead of or behind the aim: after ``rebase_after`` such states it becomes the lag's zero.
+δ_lat is a fraction of the beam's focal spot: the first null of a square aperture D at depth z
+is λ z / D from the axis (Goodman, *Introduction to Fourier Optics*, §4.4: the sinc of the
+aperture's transform), and the restoring force of a focus or a vortex's core wall peaks inside
+it; along z a beam trap's well is the focal depth, several mm, so δ_ax is a length of its own.
+(The octahedron, a cage λ/2 across, keeps its design speed.)
 """
 
 from __future__ import annotations
@@ -212,13 +213,9 @@ class Governor:
             return max(self.cfg.min_speed_m_s, speed_m_s * max(0.6, 1.0 / self.ratio))
         if (self.ratio < self.cfg.raise_below and speed_m_s < self.max_speed_m_s
                 and (now_ns - self.raised_ns) * 1e-9 >= self.cfg.raise_every_s):
-            # the lag is ∝ v (drag lag v τ and the staircase's share v T / 2): the speed that
-            # makes it raise_below of the allowed is v × raise_below / ratio, at most
-            # raise_factor × v in one raise (the ratio's noise at low speed)
             self.raised_ns = now_ns
             self.raises += 1
-            factor = min(self.cfg.raise_factor, self.cfg.raise_below / max(self.ratio, 1e-6))
-            return min(self.max_speed_m_s, speed_m_s * factor)
+            return min(self.max_speed_m_s, speed_m_s * self.cfg.raise_factor)
         return speed_m_s
 
 

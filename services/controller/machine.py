@@ -372,6 +372,8 @@ class TrappingMachine:
                 params[name] = float(params[name]) * self.drive_scale
         if rest is not None:
             params["rest_material"] = rest
+        if self.state == MOVING and self.carrier is not None and self.cfg.move_phase_bits:
+            params["phase_bits"] = self.cfg.move_phase_bits  # a carry's coarser holograms
         out.traps.append(m.TrapCommand(
             trap_id=trap.trap_id, kind=kind, position_m=trap.position_m.copy(),
             params=params, trace=trace,
@@ -674,6 +676,13 @@ class TrappingMachine:
                  now_ns, out)
         return out
 
+    def _full_depth(self, trace: m.Trace | None, out: Output) -> None:
+        """A carry is over and the particle held: its last trap again, at the hologram
+        service's full depth (the carry's were ``move_phase_bits`` deep)."""
+        t = self.current
+        if self.cfg.move_phase_bits and t is not None and t.kind != "off":
+            self.current = self._command(t.kind, t.position_m, trace, out)
+
     def _end_move(self, why: str, now_ns: int, kept: bool) -> None:
         c = self.carrier
         if c is None:
@@ -720,6 +729,7 @@ class TrappingMachine:
                                   f"{_mm(goal)} after "
                                   f"{(now_ns - c.started_ns) * 1e-9:.2f} s, {c.replans} "
                                   f"re-plans, {c.end_fixes} end corrections", now_ns, out)
+                self._full_depth(st.trace.stamped(STAGE), out)
             elif (at_rest and now_ns >= self.learn_ready_ns
                   and c.end_fixes < self.cfg.move_end_fixes):
                 # at rest beside the target: the rest error here is not the start's (a rest
@@ -739,11 +749,11 @@ class TrappingMachine:
             out.notes.append(f"move re-planned ({c.replans}/{self.cfg.move_max_replans}) "
                              f"from {_mm(p)} at {c.speed_m_s * 1e3:.2f} mm/s")
             action, point = c.next_point(p, now_ns, latency.t_trans_p90_s + age_s)
-        if action == "give-up":
-            self.current = self._place_rest(trap.kind, p, st.trace.stamped(STAGE), out)
+        if action == "give-up":  # held where it is, at full depth (the move is over)
             self._go(HOLDING, f"move stopped: the particle is {_mm(c.max_off_path_m)} off "
                               f"the path after {c.replans} re-plans; holding it where it is",
                      now_ns, out)
+            self.current = self._place_rest(trap.kind, p, st.trace.stamped(STAGE), out)
             return
         if action == "place" and point is not None:
             self.current = self._place_rest(trap.kind, point, st.trace.stamped(STAGE), out)
@@ -1142,6 +1152,7 @@ class TrappingMachine:
                 self._go(HOLDING, f"move timed out after {self.cfg.move_timeout_s:.1f} s: "
                                   f"{_mm(c.s_cmd_m)} of {_mm(c.path.length_m)} done; holding",
                          now_ns, out)
+                self._full_depth(None, out)
             elif self.last_state is not None:
                 self._carry(self.last_state, now_ns, out)  # the next step once applied
         return out
