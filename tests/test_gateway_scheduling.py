@@ -1,6 +1,7 @@
 """The gateway's hand-over between the receiving thread and the CAN thread (services/gateway):
 a transfer a receiving thread started is always finished, the newest waiting hologram wins,
-and only one thread drives the sender at a time."""
+and only one thread drives the sender at a time; and a restart's sync query does not hold up
+the watchdog."""
 
 from __future__ import annotations
 
@@ -72,3 +73,37 @@ def test_on_the_link_clock_the_newest_hologram_that_had_arrived_is_taken() -> No
     work.release()
     assert work.take(0.0) == ("h3", wall0 + 30_000_000) and len(drops) == 1
     assert work.pending is None and not work.earlier
+
+
+def test_a_restarted_gateways_sync_query_does_not_hold_up_the_watchdog(monkeypatch) -> None:
+    """A restarted gateway asks the controller what the boards drive; a controller that is
+    gone answers nothing for the query's timeout. The watchdog on the same tick must trip at
+    once (it once waited the 2 s with the query)."""
+    import time
+
+    from services.gateway import __main__ as gwmod
+
+    gw = gwmod.Gateway([])
+    for name in ("publisher", "subscribe", "spawn_thread"):
+        monkeypatch.setattr(gw, name, lambda *a, **k: None)
+    monkeypatch.setattr(gw, "_connect", lambda: False)
+    gw.setup()
+    asked: list[str] = []
+
+    def silent_controller(session, key, timeout_s):
+        time.sleep(timeout_s)
+        asked.append(str(key))
+        return []
+
+    monkeypatch.setattr(gwmod, "get_replies", silent_controller)
+    gw.controller_last = {"state": "holding", "trap_id": 5}  # it said so before it died
+    gw.watchdog_armed = True
+    gw.last_activity = time.monotonic() - gw.cfg.watchdog.timeout_s - 1.0
+    t0 = time.monotonic()
+    gw.tick()
+    assert time.monotonic() - t0 < 0.5 * gw.cfg.watchdog.sync_query_timeout_s
+    assert gw.watchdog_tripped and gw.wd_mode == "holding" and gw.wd_tripped_ns > 0
+    assert gw._sync_thread is not None
+    gw.tick()  # the query still runs: no second one
+    gw._sync_thread.join(gw.cfg.watchdog.sync_query_timeout_s + 2.0)
+    assert asked == [str(gw.keys.status("controller"))] and gw.committed is None
