@@ -68,10 +68,9 @@ def test_path_projection_and_arc_length():
     assert s == pytest.approx(0.5e-3) and d == pytest.approx(0.2e-3)
 
 
-def held_machine(material: str = "positive", **overrides
-                 ) -> tuple[TrappingMachine, m.TrapCommand, int]:
+def held_machine(material: str = "positive") -> tuple[TrappingMachine, m.TrapCommand, int]:
     """A machine holding a particle at its applied trap; returns it, the trap, next trigger."""
-    mc = machine(confirm_s=0.2, **overrides)
+    mc = machine(confirm_s=0.2)
     arm(mc, material)
     (cmd,) = acquire(mc)
     apply(mc, cmd, now(3))
@@ -484,22 +483,3 @@ def test_the_carrot_runs_at_most_one_step_ahead_of_the_applied_trap():
     c.applied(100, T0, T0 + 10**6)
     assert c.s_applied_m == pytest.approx(cfg.max_step_m)
     assert gov.max_speed_m_s == pytest.approx(1e-3)
-
-
-def test_a_carry_with_move_phase_bits_sends_coarser_holograms_then_holds_at_full_depth():
-    mc, cmd, tid = held_machine("positive", move_phase_bits=5)
-    assert "phase_bits" not in cmd.params  # the hold before: the service's own depth
-    start = cmd.position_m
-    move(mc, start + np.array([0.0, 0.0, -0.004]), now(tid))
-    _, traps = run_move(mc, start, tid)
-    assert mc.state == HOLDING and "arrived" in mc.reason
-    *carried, last = traps
-    assert carried and all(t.params.get("phase_bits") == 5 for t in carried)
-    # arrived: the same trap again, at full depth
-    assert "phase_bits" not in last.params
-    np.testing.assert_allclose(last.position_m, carried[-1].position_m)
-    # by default a carry keeps the service's depth
-    mc, cmd, tid = held_machine("positive")
-    move(mc, start + np.array([0.0, 0.0, -0.004]), now(tid))
-    _, traps = run_move(mc, start, tid)
-    assert traps and not any("phase_bits" in t.params for t in traps)

@@ -213,7 +213,16 @@ class RestCompensator:
         cache that cannot be written is logged and left (the table stays in memory)."""
         path = self.cache_file
         assert path is not None
-        same = ("force_model", "kind", "material", "diameter_m", "rig")
+
+        def ident(t: dict[str, Any]) -> tuple[Any, ...] | None:
+            """Which table ``t`` is (None: one this code cannot read, kept as it is)."""
+            try:
+                return (t.get("force_model"), t.get("rig"), table_key(
+                    str(t.get("kind")), str(t.get("material")), float(t["diameter_m"]),
+                    t.get("params")))
+            except (KeyError, TypeError, ValueError):
+                return None
+
         try:
             doc: dict[str, Any] = {}
             if path.exists():
@@ -223,9 +232,8 @@ class RestCompensator:
                     doc = {}
                 if not (isinstance(doc, dict) and isinstance(doc.get("tables", []), list)):
                     doc = {}
-            kept = [t for t in doc.get("tables", []) if isinstance(t, dict) and not (
-                all(t.get(k) == entry[k] for k in same)
-                and params_key(t.get("params")) == params_key(entry.get("params")))]
+            kept = [t for t in doc.get("tables", []) if isinstance(t, dict)
+                    and ident(t) != ident(entry)]
             path.parent.mkdir(parents=True, exist_ok=True)
             tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
             tmp.write_text(json.dumps({"note": "rest-offset tables computed by a service "

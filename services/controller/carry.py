@@ -58,6 +58,7 @@ it; along z a beam trap's well is the focal depth, several mm, so δ_ax is a len
 from __future__ import annotations
 
 import math
+from collections import deque
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -173,10 +174,9 @@ class Governor:
     peak_ratio: float = 0.0
     at_floor: int = 0  # consecutive states at the floor with the lag too large
     rebases: int = 0
-    # per state: (s since the first, speed m/s, lag ratio, lag m (3)); the last HISTORY
-    history: list[tuple[float, ...]] = field(default_factory=list)
+    # per state: (s since the first, speed m/s, lag ratio, lag m (3)); the last 600 (40 s)
+    history: deque[tuple[float, ...]] = field(default_factory=lambda: deque(maxlen=600))
     t0_ns: int = 0
-    HISTORY = 600
 
     def update(self, speed_m_s: float, rest_point_m: np.ndarray, particle_m: np.ndarray,
                now_ns: int) -> float:
@@ -193,7 +193,6 @@ class Governor:
             self.t0_ns = now_ns
         self.history.append((round((now_ns - self.t0_ns) * 1e-9, 3), speed_m_s, r,
                              *(float(v) for v in lag)))
-        del self.history[:-self.HISTORY]
         return speed_m_s
 
     def _update(self, speed_m_s: float, raw: np.ndarray, now_ns: int) -> float:
@@ -235,10 +234,15 @@ class Path:
     def length_m(self) -> float:
         return float(self.cum[-1])
 
-    def at(self, s_m: float) -> np.ndarray:
-        """The point at arc length ``s_m`` (clamped to the path)."""
+    def _segment(self, s_m: float) -> tuple[int, float]:
+        """(index of the segment holding arc length ``s_m``, s_m clamped to the path)."""
         s = min(max(s_m, 0.0), self.length_m)
         i = int(np.clip(np.searchsorted(self.cum, s, side="right") - 1, 0, len(self.cum) - 2))
+        return i, s
+
+    def at(self, s_m: float) -> np.ndarray:
+        """The point at arc length ``s_m`` (clamped to the path)."""
+        i, s = self._segment(s_m)
         span = self.cum[i + 1] - self.cum[i]
         t = 0.0 if span <= 0 else (s - self.cum[i]) / span
         return self.points[i] + t * (self.points[i + 1] - self.points[i])
@@ -260,8 +264,7 @@ class Path:
     def direction_at(self, s_m: float) -> np.ndarray:
         """The unit tangent of the segment at arc length ``s_m`` (zeros on a zero-length
         path)."""
-        s = min(max(s_m, 0.0), self.length_m)
-        i = int(np.clip(np.searchsorted(self.cum, s, side="right") - 1, 0, len(self.cum) - 2))
+        i, _ = self._segment(s_m)
         d = self.points[i + 1] - self.points[i]
         n = float(np.linalg.norm(d))
         return d / n if n > 0 else np.zeros(3)
@@ -305,6 +308,20 @@ class Carrier:
     applied_id: int = -1  # its id
     transfer_s: float | None = None  # smoothed time a hologram of this carry took to apply
     ceiling_scale: float = 1.0  # what the re-plans left of the governor's ceiling
+    # one step per applied hologram (m/s): from the latency estimate, then the measured transfer
+    step_limit_m_s: float = math.inf
+
+    def __post_init__(self) -> None:
+        self._set_ceiling()
+
+    def _set_ceiling(self) -> None:
+        """The governor's ceiling: one step per transfer, at most the cap, × what the re-plans
+        left of it; the speed never above it."""
+        if self.governor is None:
+            return
+        cap = math.inf if self.cfg.max_speed_m_s is None else self.cfg.max_speed_m_s
+        self.governor.max_speed_m_s = self.ceiling_scale * min(self.step_limit_m_s, cap)
+        self.speed_m_s = min(self.speed_m_s, self.governor.max_speed_m_s)
 
     def applied(self, trap_id: int, t_tx_start_ns: int, t_commit_ns: int) -> None:
         """A trap of this carry reached the array (its transfer began at ``t_tx_start_ns``,
@@ -320,13 +337,8 @@ class Carrier:
         if not 0.0 < took < 10.0:
             return
         self.transfer_s = took if self.transfer_s is None else 0.7 * self.transfer_s + 0.3 * took
-        if self.governor is not None:
-            self.governor.max_speed_m_s = (self.ceiling_scale * self.cfg.max_step_m
-                                           / self.transfer_s)
-            if self.cfg.max_speed_m_s is not None:
-                self.governor.max_speed_m_s = min(self.governor.max_speed_m_s,
-                                                  self.cfg.max_speed_m_s)
-            self.speed_m_s = min(self.speed_m_s, self.governor.max_speed_m_s)
+        self.step_limit_m_s = self.cfg.max_step_m / self.transfer_s
+        self._set_ceiling()
 
     def observe(self, trap_id: int, rest_point_m: np.ndarray, particle_m: np.ndarray,
                 now_ns: int) -> None:
@@ -351,9 +363,8 @@ class Carrier:
         ahead = self.path.remaining_from(s_p)
         self.path = Path(np.vstack([np.asarray(particle_m, float), ahead]))
         self.speed_m_s *= self.cfg.replan_slowdown
-        if self.governor is not None:  # what lagged sideways once may again: a lower ceiling
-            self.governor.max_speed_m_s *= self.cfg.replan_slowdown
-        self.ceiling_scale *= self.cfg.replan_slowdown
+        self.ceiling_scale *= self.cfg.replan_slowdown  # what lagged once may again
+        self._set_ceiling()
         self.placed_s_m.clear()  # arc lengths of the old path
         self.s_applied_m, self.applied_id = 0.0, -1  # the new path starts at the particle
         self.s_cmd_m, self.t_cmd_ns = 0.0, now_ns

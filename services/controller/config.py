@@ -74,7 +74,6 @@ class ControllerConfig:
         "move_track_gain": (0.0, 1.0),
         "move_track_max_step_m": (0.0, 0.005),
         "move_end_fixes": (0, 100),
-        "move_phase_bits": (0, 16),
         "learn_drive_max_height_m": (0.0, 0.05),
         "learn_unrest_s": (0.1, 60.0),
         "learn_drive_step": (0.1, 1.0),
@@ -211,16 +210,6 @@ class ControllerConfig:
     move_track_gain: float = 0.2
     move_track_max_step_m: float = 5.0e-5
     move_end_fixes: int = 5
-    # Holograms of a carry are this many bits deep (hologram param phase_bits; 0: the hologram
-    # service's own depth). Fewer bits are a smaller CAN payload (5 bits: 5/8 of 8, a new trap
-    # every ≈ 52 ms instead of 80 on classic CAN), and the drive level survives them
-    # (common.acoustics.traps.levelled_levels: in the twin the planned focus and vortex at 5
-    # bits rest the particle within 0.04 mm and 4 % of the stiffness of the float phases). But
-    # the carry is not faster for it: PDMS 700 µm sideways in the 53-kPa focus follows at
-    # ≈ 2.9 mm/s (the 8-bit ceiling, one 0.2-mm step per 80 ms); with 5 bits the governor went
-    # above that to lag ratios of 1.5-3.1 and cut, 9.4 s median against 6.3 s (5 drops, seed
-    # 100). Off by default; the boards take 4-8 bits.
-    move_phase_bits: int = 0
     move_arrive_m: float = 1.5e-4  # arrived: within this of the target and at rest → holding
     move_timeout_s: float = 30.0  # not arrived this long after the move began → holding there
     # The carrot stops while the latest stereo state is older than move_stale_s (it never runs

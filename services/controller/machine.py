@@ -55,6 +55,7 @@ state are refused with a reason (``Output.refused``) and change nothing.
 
 from __future__ import annotations
 
+import math
 import time
 from collections import OrderedDict
 from dataclasses import dataclass, field, fields, replace
@@ -372,8 +373,6 @@ class TrappingMachine:
                 params[name] = float(params[name]) * self.drive_scale
         if rest is not None:
             params["rest_material"] = rest
-        if self.state == MOVING and self.carrier is not None and self.cfg.move_phase_bits:
-            params["phase_bits"] = self.cfg.move_phase_bits  # a carry's coarser holograms
         out.traps.append(m.TrapCommand(
             trap_id=trap.trap_id, kind=kind, position_m=trap.position_m.copy(),
             params=params, trace=trace,
@@ -652,17 +651,16 @@ class TrappingMachine:
         eps = start - trap.rest_point_m if s == HOLDING else np.zeros(3)
         self.rest_offset = self.rest_offset + eps
         governor = None
-        if governed:
-            governor = Governor(
-                gcfg, max_speed_m_s=min(lim.step_m_s, lim.cap_m_s),
-                reference_m=np.zeros(3), raised_ns=now_ns)
+        if governed:  # its ceiling is the carrier's (one step per transfer, the cap)
+            governor = Governor(gcfg, max_speed_m_s=math.inf, reference_m=np.zeros(3),
+                                raised_ns=now_ns)
         self.carrier = Carrier(path, lim.speed_m_s, CarryConfig(
             max_step_m=step, min_step_m=self.cfg.move_min_step_m,
             replan_lag_m=self.cfg.move_replan_lag_m, allowed_lag_m=self.cfg.move_allowed_lag_m,
             replan_slowdown=self.cfg.move_replan_slowdown,
             max_replans=self.cfg.move_max_replans, arrive_m=self.cfg.move_arrive_m,
             max_speed_m_s=cap),
-            started_ns=now_ns, t_cmd_ns=now_ns, governor=governor)
+            started_ns=now_ns, t_cmd_ns=now_ns, governor=governor, step_limit_m_s=lim.step_m_s)
         self.move_limit = lim
         self._go(MOVING, f"moving {_mm(path.length_m)} to {_mm(path.points[-1])} via "
                          f"{len(waypoints)} waypoints (rest {_mm(eps)} from the trap's "
@@ -676,13 +674,6 @@ class TrappingMachine:
                  now_ns, out)
         return out
 
-    def _full_depth(self, trace: m.Trace | None, out: Output) -> None:
-        """A carry is over and the particle held: its last trap again, at the hologram
-        service's full depth (the carry's were ``move_phase_bits`` deep)."""
-        t = self.current
-        if self.cfg.move_phase_bits and t is not None and t.kind != "off":
-            self.current = self._command(t.kind, t.position_m, trace, out)
-
     def _end_move(self, why: str, now_ns: int, kept: bool) -> None:
         c = self.carrier
         if c is None:
@@ -690,21 +681,23 @@ class TrappingMachine:
         self.last_move = {
             "target_m": c.target_m.tolist(), "kept": kept, "why": why,
             "duration_s": (now_ns - c.started_ns) * 1e-9, "replans": c.replans,
-            "max_off_path_m": c.max_off_path_m, **self._governor_details(c),
+            "max_off_path_m": c.max_off_path_m, **self._governor_details(c, history=True),
         }
         self.carrier = None
 
     @staticmethod
-    def _governor_details(c: Carrier) -> dict[str, Any]:
+    def _governor_details(c: Carrier, history: bool = False) -> dict[str, Any]:
+        """The governor's account; ``history`` (per state: t s, speed m/s, lag ratio, lag x,
+        y, z m) only for the finished move, not in every status reply while moving."""
         g = c.governor
         if g is None:
             return {}
-        return {"governor": {"final_speed_m_s": c.speed_m_s, "raises": g.raises,
-                             "cuts": g.cuts, "rebases": g.rebases,
-                             "peak_lag_ratio": g.peak_ratio,
-                             "lag_ratio": g.ratio,
-                             # per state: t s, speed m/s, lag ratio, lag x, y, z m
-                             "history": [list(h) for h in g.history]}}
+        out: dict[str, Any] = {"final_speed_m_s": c.speed_m_s, "raises": g.raises,
+                               "cuts": g.cuts, "rebases": g.rebases,
+                               "peak_lag_ratio": g.peak_ratio, "lag_ratio": g.ratio}
+        if history:
+            out["history"] = [list(h) for h in g.history]
+        return {"governor": out}
 
     def _carry(self, st: m.ParticleState, now_ns: int, out: Output) -> None:
         """One step of the move in progress (on a stereo state or a tick)."""
@@ -729,7 +722,6 @@ class TrappingMachine:
                                   f"{_mm(goal)} after "
                                   f"{(now_ns - c.started_ns) * 1e-9:.2f} s, {c.replans} "
                                   f"re-plans, {c.end_fixes} end corrections", now_ns, out)
-                self._full_depth(st.trace.stamped(STAGE), out)
             elif (at_rest and now_ns >= self.learn_ready_ns
                   and c.end_fixes < self.cfg.move_end_fixes):
                 # at rest beside the target: the rest error here is not the start's (a rest
@@ -749,11 +741,11 @@ class TrappingMachine:
             out.notes.append(f"move re-planned ({c.replans}/{self.cfg.move_max_replans}) "
                              f"from {_mm(p)} at {c.speed_m_s * 1e3:.2f} mm/s")
             action, point = c.next_point(p, now_ns, latency.t_trans_p90_s + age_s)
-        if action == "give-up":  # held where it is, at full depth (the move is over)
+        if action == "give-up":
+            self.current = self._place_rest(trap.kind, p, st.trace.stamped(STAGE), out)
             self._go(HOLDING, f"move stopped: the particle is {_mm(c.max_off_path_m)} off "
                               f"the path after {c.replans} re-plans; holding it where it is",
                      now_ns, out)
-            self.current = self._place_rest(trap.kind, p, st.trace.stamped(STAGE), out)
             return
         if action == "place" and point is not None:
             self.current = self._place_rest(trap.kind, point, st.trace.stamped(STAGE), out)
@@ -1152,7 +1144,6 @@ class TrappingMachine:
                 self._go(HOLDING, f"move timed out after {self.cfg.move_timeout_s:.1f} s: "
                                   f"{_mm(c.s_cmd_m)} of {_mm(c.path.length_m)} done; holding",
                          now_ns, out)
-                self._full_depth(None, out)
             elif self.last_state is not None:
                 self._carry(self.last_state, now_ns, out)  # the next step once applied
         return out

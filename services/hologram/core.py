@@ -14,12 +14,12 @@ centre is shifted by the tabulated equilibrium offset. The hologram's ``position
 commanded rest position.
 
 ``phase_bits`` (a whole number, 1 ≤ phase_bits ≤ this service's depth) asks for a coarser
-hologram than the service's own: the controller carries a particle with 5-bit holograms, 5/8 of
-the CAN payload of 8-bit ones, so a new trap reaches the array every ≈ 50 ms instead of 80 ms
-on classic CAN. The levels come from :func:`common.acoustics.traps.synthesize_levels` at every
-depth: the drive level's carrier in whole phase steps, so that a trap far below full level
-keeps its pressure when the steps are coarse (in the twin the planned PDMS focus and PS vortex
-at 5 bits rest the particle within 0.04 mm and 4 % of the stiffness of the float phases).
+hologram than the service's own (fewer CAN bytes: 5 bits are 5/8 of the payload of 8). The
+levels come from :func:`common.acoustics.traps.synthesize_levels` at every depth: the drive
+level's carrier in whole phase steps, so that a trap far below full level keeps its pressure
+when the steps are coarse (in the twin the planned PDMS focus and PS vortex at 5 bits rest the
+particle within 0.04 mm and 4 % of the stiffness of the float phases). The controller does not
+ask for it: carrying with 5-bit holograms was slower, not faster (docs/results.md).
 
 Drive parameters (every kind: ``level``, 0 < level ≤ 1, the fraction of the trap's full
 pressure; a focus: ``pressure_pa``, its focal pressure amplitude in Pa) are realised with
