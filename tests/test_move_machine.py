@@ -90,14 +90,16 @@ def run_move(mc: TrappingMachine, start: np.ndarray, tid: int, tau_s: float = 0.
              applied_log: list[np.ndarray] | None = None, rest_error_m=(0.0, 0.0, 0.0)
              ) -> tuple[list[np.ndarray], list[m.TrapCommand]]:
     """Simulate: the particle relaxes toward the applied trap with time constant tau_s (× a
-    factor ``lag_extra`` on the step it makes), each trap applied t_trans_s after it was sent;
+    factor ``lag_extra`` on the step it makes); the gateway sends one trap at a time, each
+    taking t_trans_s, and of those sent meanwhile keeps only the newest (as the real one);
     the machine sees the particle every frame and ticks every 20 ms (``applied_log`` gets the
     applied trap's position at every tick). The particle rests ``rest_error_m`` from where the
     trap was commanded (a rest table made for another size; a function of the trap's position:
     a table made on the axis)."""
     p = np.array(start, float)
     applied = None
-    pending: list[tuple[int, m.TrapCommand]] = []
+    on_wire: tuple[int, m.TrapCommand] | None = None  # (commit ns, trap)
+    waiting: m.TrapCommand | None = None  # the newest sent while one is on the wire
     traps: list[m.TrapCommand] = []
     path = [p.copy()]
     t = now(tid)
@@ -106,11 +108,12 @@ def run_move(mc: TrappingMachine, start: np.ndarray, tid: int, tau_s: float = 0.
     next_frame = t
     while t < end and mc.state == MOVING:
         t += round(dt * 1e9)
-        for due, cmd in list(pending):
-            if due <= t:
-                apply(mc, cmd, due)
-                applied = cmd
-                pending.remove((due, cmd))
+        while on_wire is not None and on_wire[0] <= t:
+            done_ns, applied = on_wire
+            apply(mc, applied, done_ns)
+            on_wire = None
+            if waiting is not None:  # the next goes on the wire as the last commits
+                on_wire, waiting = (done_ns + round(t_trans_s * 1e9), waiting), None
         if applied is not None:
             err = rest_error_m(applied.position_m) if callable(rest_error_m) else rest_error_m
             rest = applied.position_m + np.asarray(err, float)
@@ -129,7 +132,10 @@ def run_move(mc: TrappingMachine, start: np.ndarray, tid: int, tau_s: float = 0.
         for out in outs:
             for cmd in out.traps:
                 traps.append(cmd)
-                pending.append((t + round(t_trans_s * 1e9), cmd))
+                if on_wire is None:
+                    on_wire = (t + round(t_trans_s * 1e9), cmd)
+                else:
+                    waiting = cmd  # latest wins
     return path, traps
 
 
