@@ -13,7 +13,7 @@ import pytest
 
 from common import messages as m
 from common.keys import Topic
-from common.rig import load_rig
+from common.rig import load_config, load_rig
 from services.controller.config import ControllerConfig
 from tests.harness import RigProcesses, get_queue, wait_for
 
@@ -109,9 +109,15 @@ def test_controller_arms_acquires_places_and_survives_a_dead_dependency() -> Non
         st = wait_state(states, "placing")
         assert st.attempts == 1
         cmd = wait_trap(traps)
-        assert cmd.kind == ControllerConfig().trap_kind("positive", load_rig().array.force_model)
+        model = load_rig().array.force_model
+        assert cmd.kind == ControllerConfig().trap_kind("positive", model)
         assert load_rig().in_workspace(cmd.position_m.tolist())
-        np.testing.assert_allclose(cmd.position_m, pos + 2 * vel / 15 + vel * 0.15, atol=1e-12)
+        # the particle should rest on the predicted point; the shipped config learns where it
+        # rests, starting from the planned trap's rest-height prior above the trap's centre
+        shipped = load_config(ControllerConfig, "deploy/config/controller.toml")
+        prior = np.array([0.0, 0.0, shipped.rest_prior_m("positive", model)])
+        np.testing.assert_allclose(cmd.position_m, pos + 2 * vel / 15 + vel * 0.15 - prior,
+                                   atol=1e-12)
         assert cmd.trace.trigger_id == 13
         assert [s.stage for s in cmd.trace.stamps] == ["capture", "locator", "controller"]
 

@@ -152,7 +152,7 @@ class ControllerConfig:
     # params.rest_material so that the particle rests *on* the commanded point under gravity
     # (the trap centre is shifted by the tabulated equilibrium offset); the servo then expects
     # no sag. The operator gives the contrast only, so each contrast names its material.
-    rest_compensation: bool = True
+    rest_compensation: bool = True  # off in the shipped controller.toml (it learns instead)
     rest_material_positive: str = "PS"
     rest_material_negative: str = "PDMS"
     # Carrying a held particle (``move``; services/controller/carry.py). Speed limit: the drag
@@ -232,7 +232,7 @@ class ControllerConfig:
     # above the focus grows with the focus's depth), so e ← (1 − 1.1 g) e, and g = 1 overshot
     # by 10 % (measured); 0.85 left PS 20-30 µm off instead of 10-20 (more of each sample's
     # noise).
-    rest_learning: bool = False
+    rest_learning: bool = False  # the shipped deploy/config/controller.toml switches it on
     # learning: after a particle escaped the planned beam trap, the next attempt uses the other
     # contrast's beam trap (machine._alternate_trap: at ka ≈ 2-3 the sign does not decide)
     learn_alternate_traps: bool = True
