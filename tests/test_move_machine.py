@@ -489,3 +489,33 @@ def test_the_carrot_runs_at_most_one_step_ahead_of_the_applied_trap():
     c.applied(100, T0, T0 + 10**6)
     assert c.s_applied_m == pytest.approx(cfg.max_step_m)
     assert gov.max_speed_m_s == pytest.approx(1e-3)
+
+
+def test_a_carry_along_z_follows_the_rest_height_s_depth_slope():
+    """Under a beam trap the particle rests higher above the centre the higher the centre
+    (plan.REST_HEIGHT_SLOPE_OF_MODEL, 0.073 per mm for the PS vortex): a learning controller
+    carrying it 8 mm down moves the centre 1 / (1 + slope) of each step, so it comes to rest on
+    the target; aimed with the constant offset learned at the start, it ended 0.58 mm past it
+    (and needed the end's re-aims)."""
+    from common.acoustics.plan import rest_height_slope
+    from tests.test_controller_learning import pw_machine
+
+    slope = rest_height_slope("positive", "partial-wave")
+    mc = pw_machine(confirm_s=0.2, rest_learning=True, rest_compensation=False)
+    arm(mc, "positive")
+    (cmd,) = acquire(mc, pos=CENTRE + np.array([0.0, 0.0, 0.006]))
+    apply(mc, cmd, now(3))
+    c0, h0 = cmd.position_m.copy(), float(mc.rest_offset[2])
+
+    def rest_error(centre_m: np.ndarray) -> np.ndarray:  # height above the centre, m
+        return np.array([0.0, 0.0, h0 + slope * (float(centre_m[2]) - float(c0[2]))])
+
+    start = c0 + rest_error(c0)
+    hold_sequence(mc, 4, 8, start)
+    assert mc.state == HOLDING, mc.reason
+    target = start - np.array([0.0, 0.0, 0.008])
+    move(mc, target, now(12))
+    path, _ = run_move(mc, start, 12, tau_s=0.05, frames=400, rest_error_m=rest_error)
+    assert mc.state == HOLDING and "arrived" in mc.reason, mc.reason
+    assert min(q[2] for q in path) >= target[2] - 1e-4  # never more than 0.1 mm past it
+    assert "0 end corrections" in mc.reason

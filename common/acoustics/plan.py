@@ -70,6 +70,28 @@ REST_HEIGHT_PRIOR_OF_MODEL: dict[str, dict[str, float]] = {
 }
 
 
+# contrast → how fast that rest height grows with the trap centre's height z (m per m):
+# a beam trap rests its particle higher above the centre the farther the centre is from the
+# array. From the planned drives' rest tables (`rest_tables.json`, 500 µm): vortex/PS at
+# 0.135, 1.36 mm at z = 23.75 → 3.27 mm at 50 (0.073 per mm, linear to 5 %); focus/PDMS at
+# 53 kPa 1.97 → 3.17 mm over z = 35-50 mm (0.080 per mm; it rises from 0.044 to 0.097 there,
+# and is ~0 below 31 mm). So a learned rest offset holds at the depth it was learned at, and a
+# carry along z moves the rest point (1 + slope) × the centre: PS 520 µm carried 8 mm down
+# came to rest 0.6 mm past the target without it. Gor'kov: its traps rest the particle at
+# the centre: none.
+REST_HEIGHT_SLOPE_OF_MODEL: dict[str, dict[str, float]] = {
+    "gorkov": {"positive": 0.0, "negative": 0.0},
+    "partial-wave": {"positive": 0.073, "negative": 0.080},
+}
+
+
+def rest_height_slope(contrast: str, force_model: str) -> float:
+    """d(rest height above the centre)/d(centre z) of the planned trap for ``contrast``
+    (dimensionless; :data:`REST_HEIGHT_SLOPE_OF_MODEL`)."""
+    planned_trap(contrast, force_model)  # the same checks, the same errors
+    return REST_HEIGHT_SLOPE_OF_MODEL[force_model][contrast]
+
+
 def rest_height_prior_m(contrast: str, force_model: str) -> float:
     """Where a particle of ``contrast`` is expected to rest above the planned trap's centre
     before it is measured (m; :data:`REST_HEIGHT_PRIOR_OF_MODEL`)."""

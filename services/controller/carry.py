@@ -308,6 +308,7 @@ class Carrier:
     applied_id: int = -1  # its id
     transfer_s: float | None = None  # smoothed time a hologram of this carry took to apply
     ceiling_scale: float = 1.0  # what the re-plans left of the governor's ceiling
+    aim_z_m: float = math.nan  # z of the last point aimed at (nan: the path's start)
     # one step per applied hologram (m/s): from the latency estimate, then the measured transfer
     step_limit_m_s: float = math.inf
 

@@ -5,7 +5,12 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import TYPE_CHECKING, Any, ClassVar
 
-from common.acoustics.plan import TRAPS_OF_MODEL, planned_trap, rest_height_prior_m
+from common.acoustics.plan import (
+    TRAPS_OF_MODEL,
+    planned_trap,
+    rest_height_prior_m,
+    rest_height_slope,
+)
 from services.controller.carry import GovernorConfig, focal_null_radius_m
 
 if TYPE_CHECKING:
@@ -318,6 +323,14 @@ class ControllerConfig:
         if not self.rest_learning or self.rest_compensation:
             return 0.0
         return rest_height_prior_m(material, force_model)
+
+    def rest_slope(self, material: str, force_model: str) -> float:
+        """How much the rest height above the planned trap's centre grows per metre of the
+        centre's z (common.acoustics.plan.REST_HEIGHT_SLOPE_OF_MODEL), for what the controller
+        aims itself: 0 with rest compensation (the hologram's table holds the depth)."""
+        if not self.rest_learning or self.rest_compensation:
+            return 0.0
+        return rest_height_slope(material, force_model)
 
     def learn_max_step_for(self, kind: str) -> float:
         """The largest change of the learned offset per update for a trap kind (m)."""

@@ -748,8 +748,24 @@ class TrappingMachine:
                      now_ns, out)
             return
         if action == "place" and point is not None:
+            self._follow_depth(c, trap.kind, point)
             self.current = self._place_rest(trap.kind, point, st.trace.stamped(STAGE), out)
             c.placed_s_m[self.current.trap_id] = c.s_cmd_m
+
+    def _follow_depth(self, c: Carrier, kind: str, point: np.ndarray) -> None:
+        """A carry's next aim at another height: above a beam trap's centre the particle rests
+        higher the higher the centre (``ControllerConfig.rest_slope``: 0.07-0.08 per mm; 0
+        with the hologram's rest tables, which hold the depth), so the offset learned where the
+        carry began changes by slope / (1 + slope) of the aim's change in z (the centre moves
+        1 / (1 + slope) of it). Without it PS 520 µm carried 8 mm down came to rest 0.6 mm past
+        the target before the end's re-aim."""
+        if kind not in BEAM_KINDS or not self.plan_as:
+            return
+        slope = self.cfg.rest_slope(self.plan_as, self.rig.array.force_model)
+        if math.isnan(c.aim_z_m):
+            c.aim_z_m = float(c.path.points[0][2])
+        dz, c.aim_z_m = float(point[2]) - c.aim_z_m, float(point[2])
+        self.rest_offset = self.rest_offset + np.array([0.0, 0.0, slope / (1 + slope) * dz])
 
     def _track(self, c: Carrier, trap: PlacedTrap, p: np.ndarray) -> None:
         """Cross-track correction while carried: the particle's offset from the path (along
