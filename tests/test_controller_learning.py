@@ -263,8 +263,9 @@ def test_a_particle_that_falls_out_of_the_window_is_lost():
 def test_a_restarted_controller_resumes_with_the_learned_offset():
     """The gateway reports the committed centre and the last ControllerState (its target):
     the offset it was placed under is target − centre, so the particle resting on the target
-    is confirmed in it again (and learning goes on from there)."""
-    b = np.array([0.0, 0.0, 2.5e-3])
+    is confirmed in it again (and learning goes on from there). (The octahedron's zone is a
+    ball, no rest window: the particle rests within its radius of the centre.)"""
+    b = np.array([0.0, 0.0, 6e-4])
     mc, target, tid = held(b)
     run(mc, b, tid, 45)
     centre = mc.current.position_m.copy()

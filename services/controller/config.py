@@ -308,11 +308,14 @@ class ControllerConfig:
         """The trapping zone radius of a trap kind (m)."""
         return self.zone_radius_focus_m if kind == "focus" else self.zone_radius_octahedron_m
 
-    def rest_window_m(self) -> tuple[float, float]:
-        """How far below and above the point it should rest on (m) a particle may rest on the
-        trap's vertical and count as in the zone: the learning window, (0, 0) without
-        ``rest_learning`` (the zone is then a ball)."""
-        if not self.rest_learning:
+    def rest_window_m(self, kind: str) -> tuple[float, float]:
+        """How far below and above the point it should rest on (m) a particle may rest on a
+        trap of ``kind``'s vertical and count as in the zone: the learning window for the beam
+        traps, which rest an unknown particle 1-3.5 mm above their centre; (0, 0) without
+        ``rest_learning`` and for the octahedron, a cage that rests it within 0.3 mm (the zone
+        is then a ball). With the window the Gor'kov octahedron needed one more catch per drop
+        (6 drops of PS 400 µm: 2.5 against 1.7 attempts)."""
+        if not self.rest_learning or kind not in BEAM_KINDS:
             return 0.0, 0.0
         return self.learn_window_below_m, self.learn_window_above_m
 

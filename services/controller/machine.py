@@ -342,7 +342,7 @@ class TrappingMachine:
         # learning: the point stays the rest window's height inside the workspace (the
         # cameras' common view), so that wherever in the window the particle rests both
         # cameras see it (above camera H's view it could never be confirmed)
-        below, above = self.cfg.rest_window_m()
+        below, above = self.cfg.rest_window_m(kind)
         lo, hi = self.rig.workspace.min_m[2] + below, self.rig.workspace.max_m[2] - above
         if lo <= hi and not lo <= rest[2] <= hi:
             rest[2] = min(max(rest[2], lo), hi)
@@ -920,7 +920,7 @@ class TrappingMachine:
         radius = self.cfg.zone_radius_m(trap.kind)
         leave = radius * self.cfg.leave_factor
         off = zone_offset(np.asarray(st.position_m, float), trap.rest_point_m,
-                          *self.cfg.rest_window_m())
+                          *self.cfg.rest_window_m(trap.kind))
         if not stereo:  # one view: only the axes that camera measures (the rest is a model)
             off = off[np.asarray(st.known_axes, bool)] if len(st.known_axes) == 3 else off
         dist = float(np.linalg.norm(off))
