@@ -5,13 +5,14 @@ the hold and started again (``tools/killtable.py``, the same cases as the full t
 
 For every process (camera H, locator, timing, controller, hologram, router, gateway): the
 particle (truth from the simulator) stays within 0.3 mm of where it was and the array stays
-on with the same trap, and once the process is back the controller is ``holding`` the same
-trap again, nothing degraded, within 5 s of the restarted process's liveliness token. Also:
-the gateway killed during a CAN transfer (the boards keep the committed trap; the restarted
-gateway commits the trap the controller waited for), the controller killed during placement
-(the restarted one takes over without an operator), two failures in a row (locator, then
-controller), the operator's off with the hologram service dead (array off at once), and the
-controller gone for good (the gateway keeps the held trap for watchdog.hold_max_s, then off).
+on with the same catch's trap (the rest learner may re-aim it), and once the process is back
+the controller is ``holding`` it again, the same attempt, nothing degraded, within 5 s of
+the restarted process's liveliness token. Also: the gateway killed during a CAN transfer
+(the boards keep the committed trap; the restarted gateway commits the trap the controller
+waited for), the controller killed during placement (the restarted one takes over without an
+operator), two failures in a row (locator, then controller), the operator's off with the
+hologram service dead (array off at once), and the controller gone for good (the gateway
+keeps the held trap for watchdog.hold_max_s, then off).
 
 CI time budget: the watch after each kill is WATCH_S = 2 s here, not the issue's 30 s;
 ``python -m tools.killtable --watch-s 30`` runs the full table (docs/results.md, Failures).
@@ -52,7 +53,8 @@ def test_a_held_particle_survives_each_failure_and_the_restart_takes_over() -> N
         assert r.kept and r.array_stayed_on, (case, r)
         assert r.max_displacement_m is not None and r.max_displacement_m <= KEEP_M, (case, r)
         assert r.resumed and r.time_to_resume_s is not None, (case, r)
-        assert r.trap_after == r.trap_before, (case, r)  # the same trap, never re-placed
+        # the same catch, never re-placed (the rest learner may re-aim it while holding)
+        assert r.trap_after >= r.trap_before and r.attempts_after == r.attempts_before, (case, r)
     # what the controller said while a dependency was gone
     assert any("locator gone" in d for d in by["locator"].degraded_seen), by["locator"]
     assert any("hologram gone" in d for d in by["hologram"].degraded_seen), by["hologram"]

@@ -5,16 +5,18 @@ script), a particle is trapped and held; then, one process after the other (came
 H, locator, timing, controller, hologram, gateway, router), the process is killed with
 SIGKILL, the particle watched for ``--watch-s`` seconds (truth from the simulator's SimTruth
 key; no loop service reads it), the process started again, and the time measured until the
-controller says ``holding`` again with the same trap (the trap id it held before the kill,
-still committed on the boards, and nothing degraded any more). Then the special cases: a kill
+controller says ``holding`` again in the same catch (the trap it held before the kill, or a
+later re-aim of it by the rest learner, still committed on the boards, the same attempt, and
+nothing degraded any more). Then the special cases: a kill
 of the gateway during a CAN transfer (at the first hologram of a small move), of the
 controller during placement, and two failures in a row (locator, then controller).
 
 One row per case: kept (the particle within ``--keep-m`` of where it was, all the watch
-long, the array on), the largest displacement, resumed (holding again with the same trap
-within ``--resume-s`` of the restarted process's liveliness token), the time to resume, how
-long the restart took (spawn → token), and what the controller reported meanwhile. The
-table is printed, and written as JSON with the load average before and after.
+long, the array on with that catch's trap), the largest displacement, resumed (holding
+again in the same catch within ``--resume-s`` of the restarted process's liveliness
+token), the time to resume, how long the restart took (spawn → token), and what the
+controller reported meanwhile. The table is printed, and written as JSON with the load
+average before and after.
 
 ``tests/test_failover.py`` runs the same cases with a shorter watch (CI time budget).
 """
@@ -71,6 +73,8 @@ class KillRecord:
     restart_s: float | None  # spawn → liveliness token of the restarted process
     trap_before: int
     trap_after: int
+    attempts_before: int = 0  # the controller's placement count: the same catch if unchanged
+    attempts_after: int = 0
     degraded_seen: list[str] = field(default_factory=list)  # what the controller reported
     states_seen: list[str] = field(default_factory=list)
     note: str = ""
@@ -260,8 +264,9 @@ def reference_position(system: FailoverSystem, span_s: float = 0.5) -> np.ndarra
 
 def watch(system: FailoverSystem, ref: np.ndarray, since_ns: int, seconds: float,
           trap_id: int) -> tuple[float | None, float, bool]:
-    """(max displacement from ``ref`` (m), longest truth gap (s), array on with the same
-    trap all along) over the truth published from ``since_ns`` for ``seconds``."""
+    """(max displacement from ``ref`` (m), longest truth gap (s), array on all along with
+    the trap ``trap_id`` or a later one: the rest learner re-aims the held trap, a new catch
+    would come after an off) over the truth published from ``since_ns`` for ``seconds``."""
     time.sleep(seconds)
     truths = [t for t in system.truths_since(since_ns) if t.present]
     if not truths:
@@ -270,14 +275,17 @@ def watch(system: FailoverSystem, ref: np.ndarray, since_ns: int, seconds: float
     disp = float(np.max(np.linalg.norm(pos - ref, axis=1)))
     stamps = [since_ns] + [t.t_ns for t in truths] + [time.time_ns()]
     gap = max(b - a for a, b in itertools.pairwise(stamps)) * 1e-9
-    on = all(t.array_enabled and t.array_trap_id in (trap_id, 0) for t in truths)
+    on = all(t.array_enabled and (t.array_trap_id >= trap_id or t.array_trap_id == 0)
+             for t in truths)
     return disp, gap, on
 
 
-def resumed_holding(system: FailoverSystem, trap_id: int, process: str) -> bool:
-    """The controller holds the same trap again and reports nothing about ``process``."""
+def resumed_holding(system: FailoverSystem, trap_id: int, attempts: int, process: str) -> bool:
+    """The controller holds the same catch again (trap ``trap_id`` or a re-aim of it, the same
+    attempt) and reports nothing about ``process``."""
     st = system.state()
-    if st is None or st.state != "holding" or st.trap_id != trap_id:
+    if (st is None or st.state != "holding" or st.trap_id < trap_id
+            or st.attempts != attempts):
         return False
     name = process.replace("-", " ")
     return name not in st.degraded and "particle unseen" not in st.degraded
@@ -289,7 +297,7 @@ def kill_case(system: FailoverSystem, case: str, victims: list[str], watch_s: fl
     with ``extra`` flags), time the resume."""
     st = system.state()
     assert st is not None and st.state == "holding"
-    trap_id = st.trap_id
+    trap_id, attempts = st.trap_id, st.attempts
     ref = reference_position(system)
     t_kill = time.time_ns()
     for i, v in enumerate(victims):
@@ -301,7 +309,8 @@ def kill_case(system: FailoverSystem, case: str, victims: list[str], watch_s: fl
     for v in victims:
         restart_s += system.restart(v, *(extra if v == victims[-1] else ()))
     t_alive = time.monotonic()
-    ok = wait_until(lambda: resumed_holding(system, trap_id, victims[-1]), resume_s + 10.0)
+    ok = wait_until(lambda: resumed_holding(system, trap_id, attempts, victims[-1]),
+                    resume_s + 10.0)
     t_res = time.monotonic() - t_alive if ok else None
     seen = system.states_since(t_kill)
     after = system.state()
@@ -313,7 +322,8 @@ def kill_case(system: FailoverSystem, case: str, victims: list[str], watch_s: fl
         watch_s=watch_s, truth_gap_s=max(gap, gap2), array_stayed_on=on and on2,
         resumed=ok and t_res is not None and t_res <= resume_s, time_to_resume_s=t_res,
         restart_s=restart_s, trap_before=trap_id,
-        trap_after=after.trap_id if after is not None else 0,
+        trap_after=after.trap_id if after is not None else 0, attempts_before=attempts,
+        attempts_after=after.attempts if after is not None else 0,
         degraded_seen=sorted({s.degraded for s in seen if s.degraded}),
         states_seen=sorted({s.state for s in seen}))
 
