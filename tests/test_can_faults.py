@@ -6,8 +6,11 @@ wire with faults → emulated boards); the multi-process case is in test_can_ser
 
 from __future__ import annotations
 
+import time
+
 import can
 import numpy as np
+import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
@@ -235,3 +238,19 @@ def test_a_lost_report_is_asked_for_with_check_and_the_hologram_commits() -> Non
     assert link.t_s - t0 >= 0.004  # it waited for the report before asking
     link.settle()
     assert np.array_equal([e for e in link.events if e.kind == "commit"][-1].levels, levels)
+
+
+def test_the_link_reports_the_stamp_each_frame_went_to_the_bus_with() -> None:
+    """A sender that measures a transfer from its first frame (tools.boardcheck) must start on
+    the frame's own bus stamp, the link's clock that the board's answers are stamped on, not
+    on the wall clock: with the sending thread kept off the CPU the two differ by that time
+    (the loaded CI saw a transfer 26 % 'faster' than its wire)."""
+    link = BusLink(FlakyBus(0, []), BusConfig(interface="remote"))
+    link._lag_ns = 5_000_000  # the link's clock 5 ms behind: the thread was off the CPU
+    before = time.time()
+    link.send(Frame(0x123, b"\x01"))
+    sent = link.bus.sent[-1]
+    assert link.last_stamp_s == sent.timestamp
+    assert sent.timestamp == pytest.approx(before - 5e-3, abs=2e-3)
+    link.send(Frame(0x124, b"\x02"), stamp_s=1234.5)
+    assert link.last_stamp_s == 1234.5

@@ -130,12 +130,16 @@ class BoardCheck:
         self.link.resync()
 
     def send(self, frames: list[Frame]) -> None:
-        """Hand ``frames`` to the bus (one batch on the emulated bus)."""
-        if not self.sent:
-            self.t_first = time.time()
+        """Hand ``frames`` to the bus (one batch on the emulated bus). The transfer's start
+        is the first frame's own bus stamp, on the link's clock like the board's answers to
+        it (the wall clock less the time this program was kept off the CPU: a start read from
+        the wall clock made a loaded transfer look up to 26 % faster than the wire)."""
+        first = not self.sent
         with self.link.batch():
             for fr in frames:
                 self.link.send(fr)
+                if first:
+                    self.t_first, first = self.link.last_stamp_s, False
         self.sent.extend(frames)
 
     def window_s(self, acks: int = 1) -> float:

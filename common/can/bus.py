@@ -180,6 +180,7 @@ class BusLink:
         self.error_frames = 0
         self.recv_errors = 0
         self._lag_ns = 0  # how far the link's clock is behind the monotonic clock
+        self.last_stamp_s = 0.0  # the stamp (wall, s) the last frame sent went to the bus with
         self.rx_clock = cfg.interface == "remote" and cfg.sender_timestamps and cfg.rx_clock
         self.lag_max_ns = 0  # the largest delivery delay taken out of the clock so far
         self._held: tuple[Frame, float] | None = None  # came after a timeout: the next recv's
@@ -284,6 +285,7 @@ class BusLink:
                 msg.timestamp = (time.time() - self._lag_ns * 1e-9 if stamp_s is None
                                  else stamp_s)
                 self.bus.send(msg)
+                self.last_stamp_s = msg.timestamp
                 return
             except (can.CanError, OSError) as exc:
                 if attempt == self.cfg.send_retries:
