@@ -308,11 +308,12 @@ class Carrier:
     applied_id: int = -1  # its id
     transfer_s: float | None = None  # smoothed time a hologram of this carry took to apply
     ceiling_scale: float = 1.0  # what the re-plans left of the governor's ceiling
-    aim_z_m: float = math.nan  # z of the last point aimed at (nan: the path's start)
+    aim_z_m: float = field(init=False)  # z of the last point aimed at (the path's start first)
     # one step per applied hologram (m/s): from the latency estimate, then the measured transfer
     step_limit_m_s: float = math.inf
 
     def __post_init__(self) -> None:
+        self.aim_z_m = float(self.path.points[0][2])
         self._set_ceiling()
 
     def _set_ceiling(self) -> None:
@@ -327,10 +328,12 @@ class Carrier:
     def applied(self, trap_id: int, t_tx_start_ns: int, t_commit_ns: int) -> None:
         """A trap of this carry reached the array (its transfer began at ``t_tx_start_ns``,
         committed at ``t_commit_ns``). The carrot runs at most one step ahead of it, so no
-        applied step is longer than ``max_step_m`` whatever the transfers take; and the
-        governor's ceiling is one step per transfer (the holograms go back to back while
-        carrying: the gateway keeps only the newest), so its speed cannot wind up beyond what
-        the array can follow."""
+        applied step is longer than ``max_step_m`` whatever the transfers take (the machine
+        also commands the next step only once the last is applied; this holds for any
+        caller); and the governor's ceiling is one step per transfer, so its speed cannot wind
+        up beyond what the array can follow. The transfer is the wire's part only: with the
+        loop's turn-around between steps the trap moves ~20 % slower than the ceiling
+        (docs/results.md, "Holograms back to back")."""
         if trap_id not in self.placed_s_m or trap_id <= self.applied_id:
             return
         self.applied_id, self.s_applied_m = trap_id, self.placed_s_m[trap_id]

@@ -323,17 +323,17 @@ class ControllerConfig:
         """The height above the trap centre (m) a catch's rest learning starts from: the
         planned trap's prior for the operator's contrast, 0 without ``rest_learning`` (or
         with rest compensation: the hologram's tables place the particle then)."""
-        if not self.rest_learning or self.rest_compensation:
-            return 0.0
-        return rest_height_prior_m(material, force_model)
+        return rest_height_prior_m(material, force_model) if self._aims_itself() else 0.0
 
     def rest_slope(self, material: str, force_model: str) -> float:
         """How much the rest height above the planned trap's centre grows per metre of the
         centre's z (common.acoustics.plan.REST_HEIGHT_SLOPE_OF_MODEL), for what the controller
         aims itself: 0 with rest compensation (the hologram's table holds the depth)."""
-        if not self.rest_learning or self.rest_compensation:
-            return 0.0
-        return rest_height_slope(material, force_model)
+        return rest_height_slope(material, force_model) if self._aims_itself() else 0.0
+
+    def _aims_itself(self) -> bool:
+        """The controller places the trap for the rest point itself (learning, no table)."""
+        return self.rest_learning and not self.rest_compensation
 
     def learn_max_step_for(self, kind: str) -> float:
         """The largest change of the learned offset per update for a trap kind (m)."""

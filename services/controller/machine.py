@@ -762,8 +762,6 @@ class TrappingMachine:
         if kind not in BEAM_KINDS or not self.plan_as:
             return
         slope = self.cfg.rest_slope(self.plan_as, self.rig.array.force_model)
-        if math.isnan(c.aim_z_m):
-            c.aim_z_m = float(c.path.points[0][2])
         dz, c.aim_z_m = float(point[2]) - c.aim_z_m, float(point[2])
         self.rest_offset = self.rest_offset + np.array([0.0, 0.0, slope / (1 + slope) * dz])
 
