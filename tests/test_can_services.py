@@ -68,18 +68,15 @@ class CanRig:
 
     def warm_up(self) -> None:
         """Send until the emulator's hologram subscription is matched (it names the trap id
-        of the state it publishes from the holograms it has heard)."""
-        for trap_id in range(10_000, 10_050):
-            _, state = self.send_any(hologram(trap_id, np.zeros((50, 50), np.uint16)))
+        of the state it publishes from the holograms it has heard). Each warm-up hologram has
+        its own levels, so that its ArrayState is told by content from a late one of the
+        hologram before (with equal levels the queue could stay one state behind, and no
+        trap id ever matched: a CI run)."""
+        for k, trap_id in enumerate(range(10_000, 10_050)):
+            _, state = self.send(hologram(trap_id, np.full((50, 50), k + 1, np.uint16)))
             if state is not None and state.trap_id == trap_id:
                 return
         raise TimeoutError("the emulator never named a trap id")
-
-    def send_any(self, holo: m.Hologram) -> tuple[m.Applied, m.ArrayState | None]:
-        self.rig.put(self.key, holo)
-        applied = self.next(self.applied, lambda a: a.trap_id == holo.trap_id, "Applied")
-        state = get_queue(self.array, 10, "ArrayState") if applied.ok else None
-        return applied, state
 
     def drain(self) -> None:
         for q in (self.applied, self.array):
