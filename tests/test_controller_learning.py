@@ -425,6 +425,94 @@ def test_a_particle_orbiting_in_the_beam_gets_a_weaker_drive():
             assert not sent and mc.details()["drive_changes"] == 0
 
 
+def test_a_particle_circling_at_about_the_rest_speed_is_weakened_and_not_confirmed_for_ever():
+    """A particle circling in the focus at about ``rest_speed_m_s`` (every other state just
+    below it: the estimate's noise) was neither confirmed (never slow for confirm_s on end)
+    nor weakened (each slow state restarted the unrest time), and the controller confirmed
+    for 23 s (the ρ 1100 kg/m³ bead of 450 µm in the loop). Now only ``confirm_s`` of
+    slow states on end count as rest: the drive is weakened after learn_unrest_s, and once
+    it may not be weakened further the catch is lost after ``confirm_timeout_s``, and retried."""
+    mc, cmd = caught("negative", True, confirm_s=0.5, lost_after_s=5.0, confirm_timeout_s=4.0)
+    rest = cmd.position_m + mc.rest_offset
+    sent, states = [], []
+    for k in range(4, 4 + 15 * 6):  # 6 s
+        a = 2 * np.pi * k / 40
+        v = (0.9e-3 if k % 2 else 1.1e-3) * np.array([-np.sin(a), np.cos(a), 0.0])
+        p = rest + 3e-4 * np.array([np.cos(a), np.sin(a), 0.0])
+        out = mc.particle(pstate(k, p, v), now(k))
+        out.states += mc.tick(now(k)).states
+        for c in out.traps:
+            apply(mc, c, now(k))
+            sent.append(c)
+        states += out.states
+    drives = [c.params["pressure_pa"] for c in sent if c.kind == "focus"]
+    assert drives[:2] == [pytest.approx(0.8 * 53e3), pytest.approx(0.64 * 53e3)]
+    lost = [st.reason for st in states if st.state == "lost"]
+    assert lost and "not at rest in the trap within 4.0 s" in lost[0], lost
+    assert not any(st.state == "holding" for st in states)
+    after = [st for st in states if st.state == "acquiring" and "retry after" in st.reason]
+    assert after and "not at rest in the trap" in after[0].reason
+
+
+def test_a_particle_at_rest_with_a_fast_state_now_and_then_is_confirmed_and_left_alone():
+    """The other side of the rule: a particle at rest whose speed estimate jumps above the
+    threshold once a second is confirmed (slow for confirm_s on end in between) and its
+    drive is not weakened."""
+    mc, cmd = caught("negative", True, confirm_s=0.5, lost_after_s=5.0)
+    rest = cmd.position_m + mc.rest_offset
+    sent, states = [], []
+    for k in range(4, 4 + 15 * 4):
+        v = np.array([1.5e-3, 0.0, 0.0]) if k % 15 == 0 else np.zeros(3)
+        out = mc.particle(pstate(k, rest, v), now(k))
+        for c in out.traps:
+            apply(mc, c, now(k))
+            sent.append(c)
+        states += out.states
+    assert any(st.state == "holding" for st in states)
+    assert mc.details()["drive_changes"] == 0
+
+
+def test_a_retry_keeps_the_trap_that_held_the_particle_and_the_drive_it_learned():
+    """The focus held an unknown particle after weakening its drive, then lost it: the retry
+    uses the focus again (not the vortex, which never held it) at the weakened drive; a
+    trap that never held the particle is still swapped for the other contrast's."""
+    mc, cmd = caught("positive", True, confirm_s=0.2, lost_after_s=5.0)
+    assert cmd.kind == "vortex"
+    centre = cmd.position_m + mc.rest_offset
+    mc.particle(pstate(4, centre, (0, 0, 0)), now(4))
+    out = mc.particle(pstate(5, centre + np.array([0.004, 0.0, -0.004]), (0, 0, -0.01)), now(5))
+    assert any("next with the focus" in st.reason for st in out.states)
+    (focus,) = acquire(mc, first=20, pos=centre + np.array([0.0, 0.0, -0.012]))
+    assert focus.kind == "focus" and focus.params["pressure_pa"] == pytest.approx(53e3)
+    apply(mc, focus, now(23))
+    rest = focus.position_m + mc.rest_offset
+    tid = 24
+    for _ in range(15 * 2):  # circling above the rest speed: weakened once
+        a = 2 * np.pi * tid / 15
+        p = rest + 3e-4 * np.array([np.cos(a), np.sin(a), 0.0])
+        for c in mc.particle(pstate(tid, p, 2e-3 * np.array([-np.sin(a), np.cos(a), 0.0])),
+                             now(tid)).traps:
+            apply(mc, c, now(tid))
+        tid += 1
+    assert mc.drive_scale == pytest.approx(0.8)
+    while mc.state != HOLDING and tid < 120:  # then at rest: held
+        mc.particle(pstate(tid, mc.current.position_m + mc.rest_offset, (0, 0, 0)), now(tid))
+        tid += 1
+    assert mc.state == HOLDING
+    out = mc.particle(pstate(tid, rest + np.array([0.0, 0.01, -0.01]), (0, 0, -0.01)),
+                      now(tid))
+    reasons = [st.reason for st in out.states]
+    assert any("again with the focus" in r for r in reasons), reasons
+    (again,) = acquire(mc, first=tid + 10, pos=rest + np.array([0.0, 0.0, -0.012]))
+    assert again.kind == "focus"
+    assert again.params["pressure_pa"] == pytest.approx(0.8 * 53e3)
+    # a new particle (armed again) starts from the plan
+    mc.command(m.ControllerCommand(action="disarm"), now(tid + 20))
+    arm(mc, "positive")
+    (fresh,) = acquire(mc, first=tid + 30)
+    assert fresh.kind == "vortex" and fresh.params["level"] == pytest.approx(0.135)
+
+
 def test_a_particle_resting_outside_the_workspace_is_not_held_however_far_the_zone_reaches():
     """A learned offset (up to 5 mm) and the capsule let a trap's zone reach below the
     workspace: a bead hung 4-7 mm under a focus at z ≈ 17 mm (the workspace ends at 25 mm) was

@@ -43,6 +43,7 @@ class ControllerConfig:
         "zone_radius_focus_m": (1e-5, 0.02),
         "rest_speed_m_s": (0.0, 1.0),
         "confirm_s": (0.0, 60.0),
+        "confirm_timeout_s": (0.1, 600.0),
         "lost_after_s": (0.01, 60.0),
         "hold_lost_after_s": (0.01, 600.0),
         "placing_timeout_s": (0.01, 600.0),
@@ -117,6 +118,11 @@ class ControllerConfig:
     leave_factor: float = 1.5
     rest_speed_m_s: float = 0.001  # "at rest": estimated speed below this (m/s)
     confirm_s: float = 0.5  # in the zone and at rest this long → holding (s)
+    # In the zone but never at rest for confirm_s this long after confirming began → lost
+    # (and the next attempt, e.g. the other trap kind): a particle that circles in its trap
+    # must not keep the controller confirming for ever (learning weakens the drive after
+    # learn_unrest_s first, twice at most before this time runs out).
+    confirm_timeout_s: float = 10.0
     lost_after_s: float = 0.6  # no particle state this long while placing → lost (s)
     # No state this long while confirming/holding → lost, but the trap stays on: a particle
     # that is held and merely unseen (frames late under load) would fall if it were switched

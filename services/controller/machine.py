@@ -172,8 +172,11 @@ class TrappingMachine:
         # learning: the planned drive (level, pressure_pa) × this; a particle lifted far above
         # its beam trap's centre gets a weaker drive (machine._learn)
         self.drive_scale = 1.0
+        self.drive_by_kind: dict[str, float] = {}  # learned drive scale per trap kind (this arm)
+        self.held_in_attempt = False  # this attempt's trap reached holding
         self.drive_changes = 0
         self.unrest_since_ns: int | None = None  # in the trap and moving since (learning)
+        self.calm_since_ns: int | None = None  # ... and slow in every state since
         self.strategy: Strategy = make_strategy(cfg.strategy, rig, cfg)
         self.attempts = 0
         self.next_trap_id = first_trap_id
@@ -404,9 +407,14 @@ class TrappingMachine:
         decide which beam holds a sphere: an elastic bead of ρ 1100 kg/m³, c_L 2400, c_T 1150
         m/s, 450 µm (positive contrast) finds no stable point in the vortex at any level from
         0.09 to 0.24 and is held by the 40-53 kPa focus (``tools.holdmap``, docs/results.md).
+        A trap that held the particle in this attempt (it reached holding and was lost later)
+        is kept: the other one has not been shown to do better (the 450-µm bead above, held
+        by the focus for 2 s and lost, was next dropped by the vortex within 0.4 s).
         Returns the note for the retry's reason ("" when nothing changed)."""
         if not (self.cfg.rest_learning and self.cfg.learn_alternate_traps and self.plan_as):
             return ""
+        if self.held_in_attempt:
+            return f"; again with the {self.kind} (it held the particle)"
         model = self.rig.array.force_model
         other = "negative" if self.plan_as == "positive" else "positive"
         kinds = (self.cfg.trap_kind(self.plan_as, model), self.cfg.trap_kind(other, model))
@@ -429,7 +437,10 @@ class TrappingMachine:
             self.plan_as, self.rig.array.force_model)]) if self.plan_as else np.zeros(3)
         self.learn_buf = []
         self.learn_follow = None
-        self.drive_scale = 1.0
+        # the drive this particle was last weakened to in this trap kind (a retry keeps it:
+        # the same particle, the same balance of push and restoring force)
+        self.drive_scale = self.drive_by_kind.get(self.kind, 1.0)
+        self.held_in_attempt = False
         self._go(PLACING, f"{self.streak} consecutive stereo detections: placing "
                           f"({self.strategy.name}, attempt {self.attempts}/"
                           f"{self.cfg.max_attempts})", now_ns, out)
@@ -787,7 +798,7 @@ class TrappingMachine:
         weaker = self.drive_scale * self.cfg.learn_drive_step
         if trap.kind not in BEAM_KINDS or weaker < self.cfg.learn_drive_min_scale - 1e-12:
             return False
-        self.drive_scale = weaker
+        self.drive_scale = self.drive_by_kind[trap.kind] = weaker
         self.drive_changes += 1
         self.learn_follow = None
         target = self.target_m if self.target_m is not None else trap.rest_point_m
@@ -801,14 +812,23 @@ class TrappingMachine:
         weaker than the beam's non-conservative push, and both scale with the drive's square
         only for the same particle, so the balance is the particle's: weaken the drive. (A
         ρ 1100 kg/m³ elastic bead of 450 µm in the focus: K_lat +2 µN/m at 30 kPa, −12 at 40,
-        −20 at 53; held at rest at 30 kPa in the twin.)"""
+        −20 at 53; held at rest at 30 kPa in the twin.)
+
+        "At rest" here is what confirming needs: slow for ``confirm_s`` on end. A single slow
+        state does not restart the unrest time (a particle circling at about
+        ``rest_speed_m_s`` is slow in every other state, and with that reset it was neither
+        weakened nor confirmed: 23 s confirming, the bead above in the loop)."""
         if not (self.cfg.rest_learning and self._settled()
                 and self.state in (CONFIRMING, HOLDING)):
-            self.unrest_since_ns = None
+            self.unrest_since_ns = self.calm_since_ns = None
             return
         if float(np.linalg.norm(st.velocity_m_s)) < self.cfg.rest_speed_m_s:
-            self.unrest_since_ns = None
+            if self.calm_since_ns is None:
+                self.calm_since_ns = now_ns
+            if (now_ns - self.calm_since_ns) * 1e-9 >= self.cfg.confirm_s:
+                self.unrest_since_ns = None
             return
+        self.calm_since_ns = None
         if self.unrest_since_ns is None:
             self.unrest_since_ns = now_ns
         elif (now_ns - self.unrest_since_ns) * 1e-9 >= self.cfg.learn_unrest_s:
@@ -932,6 +952,7 @@ class TrappingMachine:
         if self.state == PLACING:
             if inside:
                 self.zone_since_ns = t_ns if speed < self.cfg.rest_speed_m_s else None
+                self.unrest_since_ns = self.calm_since_ns = None  # this catch's own times
                 self._go(CONFIRMING, f"particle {_mm(dist)} from trap {trap.trap_id} (zone "
                                      f"{_mm(radius)})", now_ns, out)
             return
@@ -961,6 +982,7 @@ class TrappingMachine:
             if rest_s >= self.cfg.confirm_s:
                 how = " (resumed after a restart, same trap)" if self.resume_deadline_ns else ""
                 self.resume_deadline_ns = 0
+                self.held_in_attempt = True
                 self._go(HOLDING, f"held: in the zone ({_mm(dist)} from trap {trap.trap_id}) "
                                   f"and at rest for {rest_s:.2f} s{how}", now_ns, out)
 
@@ -1114,6 +1136,7 @@ class TrappingMachine:
         self.material = self.plan_as = material
         self.kind = self.cfg.trap_kind(material, self.rig.array.force_model)
         self.attempts = 0
+        self.drive_by_kind = {}  # a new particle: every kind at its planned drive
         self.off_pending = 0
 
     def tick(self, now_ns: int) -> Output:
@@ -1142,6 +1165,10 @@ class TrappingMachine:
             self.resume_deadline_ns = 0
             self._lose(f"resumed trap not confirmed within {self.cfg.resume_timeout_s:.1f} s "
                        "of the restart: nothing held, array off", now_ns, out)
+        elif (self.state == CONFIRMING and not self.resume_deadline_ns
+              and (now_ns - self.t_changed_ns) * 1e-9 > self.cfg.confirm_timeout_s):
+            self._lose(f"not at rest in the trap within {self.cfg.confirm_timeout_s:.1f} s of "
+                       f"reaching its zone (confirm_timeout_s)", now_ns, out)
         elif self.state in TRAPPING and not held and silent_s > limit:
             self._lose(f"no particle state for {silent_s:.2f} s", now_ns, out)
         elif (
