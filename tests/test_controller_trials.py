@@ -15,6 +15,7 @@ from tools.trials import (
     path_errors_m,
     summarise,
     table,
+    truth_off_zone_m,
     validate,
 )
 
@@ -139,3 +140,19 @@ def test_locator_errors_against_the_truth_of_each_trigger() -> None:
               for t in truths]
     assert locator_errors(fallen, states, preds, None, seen=in_view)[
         "state_error_median_m"] is None
+
+
+def test_held_is_checked_on_the_truth_with_the_controller_s_own_zone():
+    """A trial counts as held only if the true particle is where the controller's zone test
+    would call it held: the capsule of the learning window (1 mm below to 2 mm above the
+    target for beam traps) widened by leave_factor × the zone radius (1.2 mm; the focus
+    3.5 mm); a bead that sank 16.7 mm under its focus while unseen is not held."""
+    aim = np.array([0.025, 0.025, 0.030])
+    up = np.array([0.0, 0.0, 1.0])
+    assert truth_off_zone_m(aim + 3.7e-3 * up, aim, "vortex") == 0.0  # 2 + 1.8 mm reach
+    assert truth_off_zone_m(aim + 4.0e-3 * up, aim, "vortex") == pytest.approx(0.2e-3)
+    assert truth_off_zone_m(aim - 2.7e-3 * up, aim, "vortex") == pytest.approx(0.0)
+    assert truth_off_zone_m(aim + np.array([1.9e-3, 0, 0]), aim, "octahedron") == (
+        pytest.approx(0.1e-3))  # no window for the cage: a 1.8-mm ball
+    assert truth_off_zone_m(aim - 16.7e-3 * up, aim, "focus") == pytest.approx(
+        16.7e-3 - 1e-3 - 1.5 * 3.5e-3)

@@ -43,7 +43,7 @@ import sys
 import threading
 import time
 from collections.abc import Callable
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
@@ -54,6 +54,7 @@ from common.keys import Topic
 from common.rig import ConfigError, load_rig
 from common.zsession import get_replies
 from services.controller.config import STRATEGIES, ControllerConfig
+from services.controller.learning import zone_offset
 from services.simulator.scenario import load_scenario
 from services.simulator.twin import particle_of
 from tools import stages
@@ -63,6 +64,20 @@ LAUNCH = REPO / "deploy" / "launch"
 _CTL = ControllerConfig()
 ZONE_OCTAHEDRON_M = _CTL.zone_radius_octahedron_m  # "kept" after a move: within the zone
 ZONE_FOCUS_M = _CTL.zone_radius_focus_m
+# "Held" is also checked on the truth: the controller's own zone test (the capsule of its
+# learning window about the target, leave_factor × the kind's zone radius) applied to the
+# true particle. The controller keeps a held particle's trap while it is merely unseen
+# (hold_lost_after_s, blind_hold_max_s), so a bead that sank out of both cameras' view was
+# "holding" at the end of a 3-s hold 16.7 mm under its trap.
+_TRUTH_ZONE = replace(_CTL, rest_learning=True)
+
+
+def truth_off_zone_m(particle_m: np.ndarray, aim_m: np.ndarray, kind: str) -> float:
+    """How far (m) the true particle is outside the zone the controller would call held for
+    a trap of ``kind`` aimed at ``aim_m`` (0 inside)."""
+    off = zone_offset(particle_m, aim_m, *_TRUTH_ZONE.rest_window_m(kind))
+    reach = _TRUTH_ZONE.leave_factor * _TRUTH_ZONE.zone_radius_m(kind)
+    return max(0.0, float(np.linalg.norm(off)) - reach)
 CAN_CHANNEL = "acoustrap"
 
 
@@ -589,6 +604,7 @@ def run_trial(system: System, trial: int, seed: int, material: str, label: str,
                                 (first_hold - t_drop) * 1e9), seen=in_view)
     # The particle's position: mean of the truth over the last second of the hold.
     particle = trap = deviation = None
+    unheld = ""  # why the truth says the particle was not held, though the controller did
     if trapped:
         window = [t for t in truths if t.present and t.t_ns >= truths[-1].t_ns - 10**9]
         if window:
@@ -599,10 +615,22 @@ def run_trial(system: System, trial: int, seed: int, material: str, label: str,
                 aim = trap_arr if target_m is None else target_m
                 deviation = float(np.linalg.norm(particle_arr - aim))
                 trap = trap_arr.tolist()
+                beyond = truth_off_zone_m(particle_arr, aim, applied.kind)
+                if beyond > 0.0:
+                    unheld = (f"not held in truth: the particle was {deviation * 1e3:.3f} mm "
+                              f"from the target, {beyond * 1e3:.3f} mm outside the "
+                              f"{applied.kind}'s zone")
+            elif applied is not None:  # the array switched off (an unknown id: not judged)
+                unheld = "not held in truth: the array was off at the end of the hold"
             particle = particle_arr.tolist()
+        else:
+            unheld = "not held in truth: no particle in the simulated tank in the last second"
+        trapped = not unheld
     rtf = [t.real_time_factor for t in truths if t.real_time_factor > 0]
     if trapped:
         outcome = "held"
+    elif unheld:
+        outcome = unheld
     elif state == "failed":
         outcome = f"failed: {reason}"
     else:
