@@ -508,9 +508,9 @@ def test_a_retry_keeps_the_trap_that_held_the_particle_and_the_drive_it_learned(
     assert again.params["pressure_pa"] == pytest.approx(0.8 * 53e3)
     # a new particle (armed again) starts from the plan
     mc.command(m.ControllerCommand(action="disarm"), now(tid + 20))
-    arm(mc, "positive")
+    arm(mc, "negative")
     (fresh,) = acquire(mc, first=tid + 30)
-    assert fresh.kind == "vortex" and fresh.params["level"] == pytest.approx(0.135)
+    assert fresh.kind == "focus" and fresh.params["pressure_pa"] == pytest.approx(53e3)
 
 
 def test_a_particle_resting_outside_the_workspace_is_not_held_however_far_the_zone_reaches():

@@ -537,6 +537,7 @@ class TrappingMachine:
             self.kind = self.cfg.trap_kind(cmd.material, self.rig.array.force_model)
             self.attempts = 0
             self.off_pending = 0
+            self.drive_by_kind = {}  # a new particle: every kind at its planned drive
             self._restart_acquisition()
             self._go(ARMED, f"armed by operator: {self.material} contrast → {self.kind} trap, "
                             f"strategy {name}", now_ns, out)
@@ -960,7 +961,7 @@ class TrappingMachine:
             where = {HOLDING: "while held", MOVING: "while carried"}.get(
                 self.state, "while confirming")
             self._lose(f"particle left the trapping zone {where}: {_mm(dist)} from trap "
-                       f"{trap.trap_id} > {_mm(leave)}"
+                       f"{trap.trap_id} > {_mm(leave)} (off by {_mm(off)})"
                        + ("" if stereo else f" (camera {st.cameras} only, on the axes it "
                           "sees)"), now_ns, out)
             return
