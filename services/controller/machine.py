@@ -11,8 +11,9 @@ States and transitions::
     placing ──particle inside the zone of the applied trap──► confirming
     confirming ──in the zone and slower than rest_speed for confirm_s──► holding
     placing / confirming / holding ──lost (no state for lost_after_s while placing or
-        hold_lost_after_s while confirming/holding, left the zone, placing timed out, the
-        strategy's path misses)──► lost ──► acquiring (retry)
+        hold_lost_after_s while confirming/holding, left the zone, placing timed out, not at
+        rest within confirm_timeout_s of confirming, the strategy's path misses)──► lost ──►
+        acquiring (retry)
         or, after max_attempts placements, ──► failed (array off, reason kept)
     any armed state but confirming/holding/moving ──a dependency's liveliness token gone──►
         fault (array off) ──all back──► armed
