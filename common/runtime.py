@@ -361,7 +361,14 @@ class Service:
             clock_key,
             lambda q: self.reply(q, m.ClockReply(host=m.HOST, t_ns=time.time_ns()), key=clock_key),
         )
-        self.setup()
+        try:
+            self.setup()
+        except BaseException:
+            # a bad calibration file, say: close what is open, or the session's threads keep
+            # the process from exiting after main() has printed the error (it hung for
+            # minutes with its liveliness never declared)
+            self._close(None)
+            raise
         token = self.session.liveliness().declare_token(self.keys.alive(self.NAME, self.instance))
         self.state = "running" if self.state == "starting" else self.state
         self.log.info("up: %s (status at %s)", self.keys.alive(self.NAME, self.instance),
@@ -384,22 +391,29 @@ class Service:
                     delay = 0
                 self.stop_event.wait(delay)
         finally:
-            self.state = "stopping"
-            for slot in self._slots:
-                slot.close()
-            try:
-                self.teardown()
-            except Exception:
-                self.log.exception("teardown failed")
-            token.undeclare()
-            for ent in reversed(self._entities):
-                with contextlib.suppress(Exception):
-                    ent.undeclare()
-            for t in self._threads:
-                t.join(timeout=2.0)
-            self.session.close()
+            self._close(token)
             self.log.info("stopped")
         return 0
+
+    def _close(self, token: Any) -> None:
+        """Stop the slots, tear down, undeclare ``token`` (if any) and every entity, join
+        the threads and close the session."""
+        self.state = "stopping"
+        for slot in self._slots:
+            slot.close()
+        try:
+            self.teardown()
+        except Exception:
+            self.log.exception("teardown failed")
+        if token is not None:
+            token.undeclare()
+        for ent in reversed(self._entities):
+            with contextlib.suppress(Exception):
+                ent.undeclare()
+        self.stop_event.set()
+        for t in self._threads:
+            t.join(timeout=2.0)
+        self.session.close()
 
     @classmethod
     def main(cls, argv: list[str] | None = None) -> int:

@@ -173,3 +173,16 @@ def test_rest_tables_use_the_measured_array_amplitude(tmp_path, scale: float) ->
         errors[name] = float(np.linalg.norm(tw.truth().position_m - CENTRE))
     assert errors["measured"] < 30e-6, errors
     assert errors["rig file"] > 2 * errors["measured"], errors
+
+
+@pytest.mark.integration
+def test_a_service_whose_set_up_fails_exits_with_the_error(tmp_path) -> None:
+    """A bad calibration file is found in ``setup()``, after the session is open: the process
+    prints the field and the value and exits (code 2) instead of hanging with its session
+    open and its liveliness never declared (it kept a trial run waiting for minutes)."""
+    missing = tmp_path / "no-such-calibration.json"
+    with RigProcesses() as rig:
+        proc = rig.start("hologram", "--rig-set", f"calibration_file={missing}", wait=False)
+        code = proc.popen.wait(timeout=30.0)
+        assert code == 2
+        assert "calibration_file" in proc.log() and str(missing) in proc.log()
