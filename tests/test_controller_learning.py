@@ -454,6 +454,33 @@ def test_a_particle_circling_at_about_the_rest_speed_is_weakened_and_not_confirm
     assert after and "not at rest in the trap" in after[0].reason
 
 
+def test_a_particle_seen_by_one_camera_while_confirming_gets_a_weaker_drive_not_when_held():
+    """A light bead lifted out of camera H's view above the vortex is seen by V alone and so
+    never confirmed: after learn_unrest_s of one-view states the drive is weakened (it then
+    rests lower, in both views). A held particle seen by one camera (a camera gone) keeps its
+    trap as it is."""
+    mc, cmd = caught("positive", True, confirm_s=0.2, lost_after_s=5.0)
+    rest = cmd.position_m + mc.rest_offset
+    mc.particle(pstate(4, rest, (0, 0, 0.002)), now(4))  # caught, still rising
+    assert mc.state == "confirming"
+    sent = []
+    for k in range(5, 5 + 30):  # then 2 s of V only, at rest
+        st = replace(pstate(k, rest, (0, 0, 0), cameras="V"), known_axes=[True, True, False])
+        for c in mc.particle(st, now(k)).traps:
+            apply(mc, c, now(k))
+            sent.append(c)
+    assert mc.state == "confirming"
+    assert [c.params["level"] for c in sent] == [pytest.approx(0.8 * 0.135)]
+    mc2 = pw_machine(confirm_s=0.2, rest_learning=True, rest_compensation=False)
+    cmd2, tid = hold_in(mc2, np.array([0.0, 0.0, 2.5e-3]))
+    sent2 = []
+    for k in range(tid, tid + 45):  # 3 s of V only while held
+        st = replace(pstate(k, cmd2.position_m + np.array([0, 0, 2.5e-3]), (0, 0, 0),
+                            cameras="V"), known_axes=[True, True, False])
+        sent2 += mc2.particle(st, now(k)).traps
+    assert mc2.state == HOLDING and not sent2
+
+
 def test_a_particle_at_rest_with_a_fast_state_now_and_then_is_confirmed_and_left_alone():
     """The other side of the rule: a particle at rest whose speed estimate jumps above the
     threshold once a second is confirmed (slow for confirm_s on end in between) and its

@@ -808,7 +808,8 @@ class TrappingMachine:
         out.notes.append(f"drive × {self.drive_scale:.3f}: {why}")
         return True
 
-    def _calm(self, st: m.ParticleState, trap: PlacedTrap, now_ns: int, out: Output) -> None:
+    def _calm(self, st: m.ParticleState, trap: PlacedTrap, now_ns: int, out: Output,
+              one_view: bool = False) -> None:
         """Learning: a particle in a beam trap that does not come to rest for
         ``learn_unrest_s`` (confirming or held) orbits it: the wall's restoring force is
         weaker than the beam's non-conservative push, and both scale with the drive's square
@@ -819,12 +820,15 @@ class TrappingMachine:
         "At rest" here is what confirming needs: slow for ``confirm_s`` on end. A single slow
         state does not restart the unrest time (a particle circling at about
         ``rest_speed_m_s`` is slow in every other state, and with that reset it was neither
-        weakened nor confirmed: 23 s confirming, the bead above in the loop)."""
+        weakened nor confirmed: 23 s confirming, the bead above in the loop). A state of one
+        camera only (``one_view``, while confirming) is never "at rest": the particle cannot be
+        confirmed in one view, and a light bead that the drive lifts out of camera H's view
+        stays there until the drive is weakened."""
         if not (self.cfg.rest_learning and self._settled()
                 and self.state in (CONFIRMING, HOLDING)):
             self.unrest_since_ns = self.calm_since_ns = None
             return
-        if float(np.linalg.norm(st.velocity_m_s)) < self.cfg.rest_speed_m_s:
+        if not one_view and float(np.linalg.norm(st.velocity_m_s)) < self.cfg.rest_speed_m_s:
             if self.calm_since_ns is None:
                 self.calm_since_ns = now_ns
             if (now_ns - self.calm_since_ns) * 1e-9 >= self.cfg.confirm_s:
@@ -835,8 +839,10 @@ class TrappingMachine:
             self.unrest_since_ns = now_ns
         elif (now_ns - self.unrest_since_ns) * 1e-9 >= self.cfg.learn_unrest_s:
             self.unrest_since_ns = now_ns
-            self._weaken(trap, f"not at rest in the trap for {self.cfg.learn_unrest_s:.1f} s",
-                         st.trace.stamped(STAGE), out)
+            why = (f"seen by camera {st.cameras} only for {self.cfg.learn_unrest_s:.1f} s"
+                   if one_view else f"not at rest in the trap for "
+                                    f"{self.cfg.learn_unrest_s:.1f} s")
+            self._weaken(trap, why, st.trace.stamped(STAGE), out)
 
     # -- learning where the particle rests ---------------------------------------------------
     def _learn(self, st: m.ParticleState, now_ns: int, out: Output) -> None:
@@ -967,7 +973,13 @@ class TrappingMachine:
                           "sees)"), now_ns, out)
             return
         if not stereo:
-            return  # one view: the zone check only (no confirming, servo, learning, carry)
+            # one view: the zone check only (no confirming, servo, learning, carry); while
+            # confirming, an unknown particle seen by one camera for learn_unrest_s counts as
+            # not at rest (a light bead lifted out of camera H's view above its trap is never
+            # confirmed: the drive is weakened so that it rests lower)
+            if self.state == CONFIRMING:
+                self._calm(st, trap, now_ns, out, one_view=True)
+            return
         if self.state == MOVING:
             self._carry(st, now_ns, out)
             return
