@@ -399,6 +399,30 @@ def test_an_unseen_held_particle_keeps_its_trap():
     assert "blind_hold_max_s" in out.states[0].reason
 
 
+def test_a_particle_last_seen_leaving_its_trap_and_then_unseen_is_lost():
+    """The exception to "unseen is no evidence of a fall": last seen outside the zone radius
+    (inside the hysteresis) and moving away from the trap faster than leaving_speed_m_s, the
+    particle left the cameras' view (a heavy bead sank out of both under its trap); beyond
+    hold_lost_after_s it is lost, not held blind. Seen leaving inside the zone radius or
+    slowly, it stays held (degraded)."""
+    cases = [((0.0, 0.0, -1.4e-3), (0.0, 0.0, -0.01), True),   # 1.4 mm below, sinking
+             ((0.0, 0.0, -1.4e-3), (0.0, 0.0, -0.002), False),  # ... at 2 mm/s
+             ((0.0, 0.0, -0.8e-3), (0.0, 0.0, -0.01), False),   # inside the zone radius
+             ((0.0, 0.0, -1.4e-3), (0.0, 0.0, +0.01), False)]   # coming back
+    for off, vel, lost in cases:
+        mc = machine(lost_after_s=0.5, hold_lost_after_s=2.0, blind_hold_max_s=600.0)
+        cmd = confirming(mc)
+        mc.particle(pstate(5, cmd.position_m + np.array(off), vel), now(5))
+        assert mc.state == CONFIRMING
+        out = mc.tick(now(5) + 2_100_000_000)
+        if lost:
+            assert LOST in [st.state for st in out.states]
+            assert "seen leaving the trap" in out.states[0].reason
+            assert "moving away at 10.0 mm/s" in out.states[0].reason
+        else:
+            assert mc.state == CONFIRMING and "particle unseen" in mc.degraded_text()
+
+
 def test_zone_exit_has_hysteresis():
     mc = machine(servo=False, leave_factor=1.5)
     cmd = confirming(mc)

@@ -100,6 +100,7 @@ class ControllerConfig:
         "learn_follow_timeout_s": (0.0, 60.0),
         "move_lost_after_s": (0.01, 600.0),
         "blind_hold_max_s": (0.1, 86400.0),
+        "leaving_speed_m_s": (0.0, 1.0),
         "view_missing_s": (0.05, 60.0),
         "resume_timeout_s": (0.1, 600.0),
         "resume_query_timeout_s": (0.0, 60.0),
@@ -292,6 +293,11 @@ class ControllerConfig:
     # A camera absent from the locator's states for view_missing_s while states come is
     # reported degraded (which camera, since when).
     blind_hold_max_s: float = 600.0
+    # ... unless it was leaving: last seen outside the zone radius (inside the hysteresis) and
+    # moving away from where it should rest faster than this. Then unseen is the particle
+    # gone out of view, not frames gone: lost (a ρ 1130 kg/m³ bead sank out of both views
+    # under its focus and was "holding, unseen" for the next blind_hold_max_s).
+    leaving_speed_m_s: float = 3.0e-3
     view_missing_s: float = 1.0
     # Restart: at start the controller asks the gateway what the boards hold (its committed
     # trap and the last ControllerState it heard, within resume_query_timeout_s; 0: never);

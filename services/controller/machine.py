@@ -1000,6 +1000,23 @@ class TrappingMachine:
                 self._go(HOLDING, f"held: in the zone ({_mm(dist)} from trap {trap.trap_id}) "
                                   f"and at rest for {rest_s:.2f} s{how}", now_ns, out)
 
+    def _leaving(self) -> str:
+        """Why the last stereo state shows the particle leaving its trap ("" if it does not):
+        outside the zone radius (the capsule about where it should rest) and moving away
+        from it faster than ``leaving_speed_m_s``."""
+        st, trap = self.last_state, self._zone_trap()
+        if st is None or trap is None:
+            return ""
+        off = zone_offset(np.asarray(st.position_m, float), trap.rest_point_m,
+                          *self.cfg.rest_window_m(trap.kind))
+        dist = float(np.linalg.norm(off))
+        if dist <= self.cfg.zone_radius_m(trap.kind):
+            return ""
+        away = float(np.dot(np.asarray(st.velocity_m_s, float), off)) / dist
+        if away <= self.cfg.leaving_speed_m_s:
+            return ""
+        return f"{_mm(dist)} from where it should rest, moving away at {away * 1e3:.1f} mm/s"
+
     def _outside_workspace_m(self, p: np.ndarray) -> float:
         """How far ``p`` (m) lies outside the rig's workspace box (0 inside)."""
         return float(np.linalg.norm(p - clamp_to_workspace(self.rig, p)[0]))
@@ -1162,7 +1179,13 @@ class TrappingMachine:
         if self.state == MOVING:
             limit = self.cfg.move_lost_after_s
         if held and silent_s > limit:
-            # unseen is no evidence of a fall: keep the trap (degraded), bounded
+            # unseen is no evidence of a fall: keep the trap (degraded), bounded; unless the
+            # last state showed the particle leaving the zone
+            leaving = self._leaving() if self.state != MOVING else ""
+            if leaving:
+                self._lose(f"no particle state for {silent_s:.1f} s after it was seen leaving "
+                           f"the trap ({leaving})", now_ns, out)
+                return out
             if silent_s > self.cfg.blind_hold_max_s:
                 self._lose(f"no particle state for {silent_s:.1f} s while {self.state} "
                            f"(> blind_hold_max_s {self.cfg.blind_hold_max_s:.0f} s): array "
