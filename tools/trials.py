@@ -9,10 +9,13 @@ timing and controller, each through its launch script in ``deploy/launch/`` when
 
 Then N drops in sequence. For each: the controller is disarmed, the simulator reset
 (``simulator/reset?seed=S+i``), the controller armed with the scenario's material (positive
-contrast → octahedral trap, negative → focus) and the chosen strategy, the particle dropped
-(``simulator/drop``). A trial is *trapped* when the controller reaches "holding" and stays
-there for ``--hold-s`` seconds before ``--timeout-s``; it fails when the controller gives up
-("failed") or time runs out.
+contrast → the planned trap of the rig's force model: the vortex or the octahedron;
+negative → the focus) and the chosen strategy, the particle dropped (``simulator/drop``). A
+trial is *trapped* when the controller reaches "holding" and stays there for ``--hold-s``
+seconds before ``--timeout-s``, and the true particle is then inside the zone the controller's
+own test would accept (``truth_off_zone_m``: a particle that went out of view is not held
+because the controller still says so); it fails when the controller gives up ("failed"), time
+runs out, or the truth says otherwise ("not held in truth: ...").
 
 Truth comes from the simulator's SimTruth key (this runner may read it; no loop service
 does). Per trial: material, diameter, trapped, time to trap (drop → holding), hold time,
