@@ -5,10 +5,12 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from common.rig import ConfigError
+from common.rig import ConfigError, load_config
+from services.controller.config import ControllerConfig
 from tests.harness import REPO
 from tools import stages
 from tools.trials import (
+    CONTROLLER_CONFIG,
     TrialRecord,
     build_parser,
     material_of,
@@ -147,12 +149,17 @@ def test_held_is_checked_on_the_truth_with_the_controller_s_own_zone():
     would call it held: the capsule of the learning window (1 mm below to 2 mm above the
     target for beam traps) widened by leave_factor × the zone radius (1.2 mm; the focus
     3.5 mm); a bead that sank 16.7 mm under its focus while unseen is not held."""
+    cfg = load_config(ControllerConfig, CONTROLLER_CONFIG)  # the shipped one: learning on
     aim = np.array([0.025, 0.025, 0.030])
     up = np.array([0.0, 0.0, 1.0])
-    assert truth_off_zone_m(aim + 3.7e-3 * up, aim, "vortex") == 0.0  # 2 + 1.8 mm reach
-    assert truth_off_zone_m(aim + 4.0e-3 * up, aim, "vortex") == pytest.approx(0.2e-3)
-    assert truth_off_zone_m(aim - 2.7e-3 * up, aim, "vortex") == pytest.approx(0.0)
-    assert truth_off_zone_m(aim + np.array([1.9e-3, 0, 0]), aim, "octahedron") == (
+    assert truth_off_zone_m(cfg, aim + 3.7e-3 * up, aim, "vortex") == 0.0  # 2 + 1.8 mm reach
+    assert truth_off_zone_m(cfg, aim + 4.0e-3 * up, aim, "vortex") == pytest.approx(0.2e-3)
+    assert truth_off_zone_m(cfg, aim - 2.7e-3 * up, aim, "vortex") == pytest.approx(0.0)
+    assert truth_off_zone_m(cfg, aim + np.array([1.9e-3, 0, 0]), aim, "octahedron") == (
         pytest.approx(0.1e-3))  # no window for the cage: a 1.8-mm ball
-    assert truth_off_zone_m(aim - 16.7e-3 * up, aim, "focus") == pytest.approx(
+    assert truth_off_zone_m(cfg, aim - 16.7e-3 * up, aim, "focus") == pytest.approx(
         16.7e-3 - 1e-3 - 1.5 * 3.5e-3)
+    # the tables' controller (no learning window): the vortex's zone is a ball too
+    tables = load_config(ControllerConfig, CONTROLLER_CONFIG,
+                         ["rest_learning=false", "rest_compensation=true"])
+    assert truth_off_zone_m(tables, aim + 3.7e-3 * up, aim, "vortex") == pytest.approx(1.9e-3)

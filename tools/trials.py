@@ -46,7 +46,7 @@ import sys
 import threading
 import time
 from collections.abc import Callable
-from dataclasses import asdict, dataclass, field, replace
+from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -54,10 +54,9 @@ import numpy as np
 
 from common import messages as m
 from common.keys import Topic
-from common.rig import ConfigError, load_rig
+from common.rig import ConfigError, load_config, load_rig
 from common.zsession import get_replies
 from services.controller.config import STRATEGIES, ControllerConfig
-from services.controller.learning import zone_offset
 from services.simulator.scenario import load_scenario
 from services.simulator.twin import particle_of
 from tools import stages
@@ -67,21 +66,21 @@ LAUNCH = REPO / "deploy" / "launch"
 _CTL = ControllerConfig()
 ZONE_OCTAHEDRON_M = _CTL.zone_radius_octahedron_m  # "kept" after a move: within the zone
 ZONE_FOCUS_M = _CTL.zone_radius_focus_m
-# "Held" is also checked on the truth: the controller's own zone test (the capsule of its
-# learning window about the target, leave_factor × the kind's zone radius) applied to the
-# true particle. The controller keeps a held particle's trap while it is merely unseen
-# (hold_lost_after_s, blind_hold_max_s), so a bead that sank out of both cameras' view was
-# "holding" at the end of a 3-s hold 16.7 mm under its trap.
-_TRUTH_ZONE = replace(_CTL, rest_learning=True)
-
-
-def truth_off_zone_m(particle_m: np.ndarray, aim_m: np.ndarray, kind: str) -> float:
-    """How far (m) the true particle is outside the zone the controller would call held for
-    a trap of ``kind`` aimed at ``aim_m`` (0 inside)."""
-    off = zone_offset(particle_m, aim_m, *_TRUTH_ZONE.rest_window_m(kind))
-    reach = _TRUTH_ZONE.leave_factor * _TRUTH_ZONE.zone_radius_m(kind)
-    return max(0.0, float(np.linalg.norm(off)) - reach)
+CONTROLLER_CONFIG = REPO / "deploy" / "config" / "controller.toml"  # what its launch script uses
 CAN_CHANNEL = "acoustrap"
+
+
+def truth_off_zone_m(cfg: ControllerConfig, particle_m: np.ndarray, aim_m: np.ndarray,
+                     kind: str) -> float:
+    """How far (m) the true particle is outside the zone that the controller, configured by
+    ``cfg``, would still call held for a trap of ``kind`` aimed at ``aim_m`` (0 inside).
+
+    "Held" is also checked on the truth with the controller's own zone test: the controller
+    keeps a held particle's trap while it is merely unseen (hold_lost_after_s,
+    blind_hold_max_s), and a bead that sank out of both cameras' view was "holding" at the
+    end of a 3-s hold 16.7 mm under its trap."""
+    off = cfg.zone_offset_m(particle_m, aim_m, kind)
+    return max(0.0, float(np.linalg.norm(off)) - cfg.leave_radius_m(kind))
 
 
 # ---------------------------------------------------------------------------------------
@@ -229,6 +228,10 @@ class System:
         self.scenario = scenario
         self.scenario_sets = list(scenario_sets or [])
         self.controller_sets = controller_sets
+        # the controller's configuration as it runs (its file and the same --set flags): the
+        # runner judges "held" on the truth with it (truth_off_zone_m)
+        self.controller_cfg: ControllerConfig = load_config(
+            ControllerConfig, CONTROLLER_CONFIG, list(controller_sets))
         self.verbose = verbose
         self.obs = Observed()
         self.procs: dict[str, Proc] = {}
@@ -618,7 +621,8 @@ def run_trial(system: System, trial: int, seed: int, material: str, label: str,
                 aim = trap_arr if target_m is None else target_m
                 deviation = float(np.linalg.norm(particle_arr - aim))
                 trap = trap_arr.tolist()
-                beyond = truth_off_zone_m(particle_arr, aim, applied.kind)
+                beyond = truth_off_zone_m(system.controller_cfg, particle_arr, aim,
+                                          applied.kind)
                 if beyond > 0.0:
                     unheld = (f"not held in truth: the particle was {deviation * 1e3:.3f} mm "
                               f"from the target, {beyond * 1e3:.3f} mm outside the "

@@ -12,8 +12,11 @@ from common.acoustics.plan import (
     rest_height_slope,
 )
 from services.controller.carry import GovernorConfig, focal_null_radius_m
+from services.controller.learning import zone_offset
 
 if TYPE_CHECKING:
+    import numpy as np
+
     from common.rig import RigConfig
 
 STRATEGIES = ("paper", "intercept")
@@ -330,6 +333,19 @@ class ControllerConfig:
         if not self.rest_learning or kind not in BEAM_KINDS:
             return 0.0, 0.0
         return self.learn_window_below_m, self.learn_window_above_m
+
+    def zone_offset_m(self, position_m: np.ndarray, expected_m: np.ndarray,
+                      kind: str) -> np.ndarray:
+        """The particle's offset (m, 3) from the zone's centre line for a trap of ``kind``
+        where it should rest at ``expected_m`` (``learning.zone_offset`` over this kind's
+        rest window): inside the zone while its length is ≤ the zone radius, out beyond
+        ``leave_factor`` × it (:meth:`leave_radius_m`)."""
+        return zone_offset(position_m, expected_m, *self.rest_window_m(kind))
+
+    def leave_radius_m(self, kind: str) -> float:
+        """How far from the zone's centre line (m) a particle of a trap of ``kind`` has left
+        the zone (the hysteresis beyond the zone radius)."""
+        return self.leave_factor * self.zone_radius_m(kind)
 
     def rest_prior_m(self, material: str, force_model: str) -> float:
         """The height above the trap centre (m) a catch's rest learning starts from: the

@@ -80,7 +80,7 @@ from services.controller.config import (
     TRAP_OF_MATERIAL,
     ControllerConfig,
 )
-from services.controller.learning import Follow, learn_step, zone_offset
+from services.controller.learning import Follow, learn_step
 from services.controller.strategy import (
     Latency,
     Strategy,
@@ -536,9 +536,7 @@ class TrappingMachine:
             self.strategy = make_strategy(name, self.rig, self.cfg)
             self.material = self.plan_as = cmd.material
             self.kind = self.cfg.trap_kind(cmd.material, self.rig.array.force_model)
-            self.attempts = 0
-            self.off_pending = 0
-            self.drive_by_kind = {}  # a new particle: every kind at its planned drive
+            self._new_particle()
             self._restart_acquisition()
             self._go(ARMED, f"armed by operator: {self.material} contrast → {self.kind} trap, "
                             f"strategy {name}", now_ns, out)
@@ -944,9 +942,9 @@ class TrappingMachine:
         if trap is None:
             return
         radius = self.cfg.zone_radius_m(trap.kind)
-        leave = radius * self.cfg.leave_factor
-        off = zone_offset(np.asarray(st.position_m, float), trap.rest_point_m,
-                          *self.cfg.rest_window_m(trap.kind))
+        leave = self.cfg.leave_radius_m(trap.kind)
+        off = self.cfg.zone_offset_m(np.asarray(st.position_m, float), trap.rest_point_m,
+                                     trap.kind)
         if not stereo:  # one view: only the axes that camera measures (the rest is a model)
             off = off[np.asarray(st.known_axes, bool)] if len(st.known_axes) == 3 else off
         dist = float(np.linalg.norm(off))
@@ -1007,8 +1005,8 @@ class TrappingMachine:
         st, trap = self.last_state, self._zone_trap()
         if st is None or trap is None:
             return ""
-        off = zone_offset(np.asarray(st.position_m, float), trap.rest_point_m,
-                          *self.cfg.rest_window_m(trap.kind))
+        off = self.cfg.zone_offset_m(np.asarray(st.position_m, float), trap.rest_point_m,
+                                     trap.kind)
         dist = float(np.linalg.norm(off))
         if dist <= self.cfg.zone_radius_m(trap.kind):
             return ""
@@ -1166,9 +1164,14 @@ class TrappingMachine:
         self.strategy = make_strategy(name, self.rig, self.cfg)
         self.material = self.plan_as = material
         self.kind = self.cfg.trap_kind(material, self.rig.array.force_model)
+        self._new_particle()
+
+    def _new_particle(self) -> None:
+        """Armed for a new particle: no attempts yet, no off pending, every trap kind at its
+        planned drive (what was learned about the last particle does not carry over)."""
         self.attempts = 0
-        self.drive_by_kind = {}  # a new particle: every kind at its planned drive
         self.off_pending = 0
+        self.drive_by_kind = {}
 
     def tick(self, now_ns: int) -> Output:
         """Time-outs: no particle state for lost_after_s, placing for too long."""
