@@ -218,6 +218,11 @@ def test_rig_sh_restarts_a_process_that_dies_up_to_the_limit(tmp_path: Path) -> 
                 assert get_queue(events, 30, "timing's token deleted") == "DELETE"
                 if round_ == 1:
                     assert get_queue(events, 60, "timing's token back") == "PUT"
+                    # rig.sh learns of the token through its own wait-alive (a ctl process,
+                    # seconds to start on a loaded machine): the second kill waits until it
+                    # has said so, or it lands while rig.sh is still waiting
+                    wait_for(lambda: "timing alive again" in rig.log(), 60,
+                             "rig.sh seeing timing alive again")
             # the log is the only trace of rig.sh giving up: a condition with no event
             wait_for(lambda: "gave up after 1 restarts" in rig.log(), 30, "rig.sh giving up")
         finally:
