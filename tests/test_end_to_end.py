@@ -12,6 +12,10 @@ the applied trap, latencies measured through the real chain (controller stamp â†
 
 from __future__ import annotations
 
+import json
+from pathlib import Path
+
+import numpy as np
 import pytest
 
 from common.rig import load_rig
@@ -26,12 +30,13 @@ RIG = "e2e"
 HOLD_S = 2.0
 
 
-def trap_and_hold(system: System, scenario: str, first_seed: int) -> None:
+def trap_and_hold(system: System, scenario: str, first_seed: int,
+                  trace_dir: Path | None = None) -> None:
     contrast, label, diameter = material_of(SCENARIOS / scenario, RIG)
     records = []
     for k in range(3):
         rec = run_trial(system, k + 1, first_seed + k, contrast, label, diameter, "",
-                        hold_s=HOLD_S, timeout_s=20.0)
+                        hold_s=HOLD_S, timeout_s=20.0, trace_dir=trace_dir)
         records.append(rec)
         if rec.trapped:
             break
@@ -46,14 +51,35 @@ def trap_and_hold(system: System, scenario: str, first_seed: int) -> None:
     assert kinds <= {kind, "off"} and kind in kinds
     assert r.t_trans_s is not None and 0.0 < r.t_trans_s < 1.0
     assert r.frame_to_field_s is not None and r.frame_to_field_s > 0.0
+    if trace_dir is not None:
+        check_trace(trace_dir / f"trial-{r.trial}-seed-{r.seed}.json", r)
 
 
-def test_ps_and_pdms_drops_are_trapped_and_held() -> None:
+def check_trace(path: Path, r) -> None:
+    """The drop's time series (``--trace-dir``) tell the trial's story: the truth at every
+    frame of the hold, the locator's states of the same triggers close to it, the trap that
+    held it among the commands, the controller through holding; and the particle's mean over
+    the last second of the truth is the record's position."""
+    doc = json.loads(path.read_text())
+    truth = np.array([row[:5] for row in doc["truth"]], float)
+    assert len(truth) >= 15 * HOLD_S  # 15 frames/s at least over the hold
+    assert np.all(np.diff(truth[:, 0]) >= 0)
+    by_trigger = {int(row[1]): row[2:5] for row in truth}
+    errors = [np.linalg.norm(np.subtract(s[2:5], by_trigger[s[1]]))
+              for s in doc["states"] if s[1] in by_trigger and s[8] == "HV"]
+    assert errors and float(np.median(errors)) < 0.5e-3, np.median(errors)
+    assert [t for t in doc["traps"] if t[2] != "off"], doc["traps"]
+    assert "holding" in [s for _, s, _ in doc["transitions"]]
+    last = truth[truth[:, 0] >= truth[-1, 0] - 1.0, 2:5].mean(axis=0)
+    np.testing.assert_allclose(last, r.particle_position_m, atol=1e-4)
+
+
+def test_ps_and_pdms_drops_are_trapped_and_held(tmp_path: Path) -> None:
     with RigProcesses(rig_name=RIG) as rig:
         system = System(rig, SCENARIOS / "ps400.toml", [])
         try:
             system.start()
-            trap_and_hold(system, "ps400.toml", first_seed=11)
+            trap_and_hold(system, "ps400.toml", first_seed=11, trace_dir=tmp_path)
             with system.obs.lock:
                 system.obs.traps.clear()
             system.restart_simulator(SCENARIOS / "pdms700.toml")

@@ -34,6 +34,10 @@ the controller reports "arrived" (state holding again), the path error (the true
 distance from the straight segment between where it was when the move was sent and the
 target: RMS and max over the move), the distance moved, and whether the particle was *kept*:
 arrived and still held ``--move-hold-s`` later, within the trap's zone of the target.
+
+``--trace-dir DIR``: each drop's time series (the truth, the locator's states, the trap
+commands, the controller's states) as JSON, to see *why* a figure is what it is
+(:mod:`tools.trialtrace`).
 """
 
 from __future__ import annotations
@@ -61,6 +65,7 @@ from services.simulator.scenario import load_scenario
 from services.simulator.twin import particle_of
 from tools import stages
 from tools.rigctl import REPO, LoopbackRig, Proc
+from tools.trialtrace import trace_document, write_trace
 
 LAUNCH = REPO / "deploy" / "launch"
 _CTL = ControllerConfig()
@@ -163,6 +168,9 @@ class Observed:
     trap_commands: int = 0
     predictions: list[m.Prediction] = field(default_factory=list)  # since the trial began
     states_seen: list[m.ParticleState] = field(default_factory=list)
+    # since the trial began, for --trace-dir: (seen at ns, command), (at ns, state, reason)
+    trap_log: list[tuple[int, m.TrapCommand]] = field(default_factory=list)
+    transitions: list[tuple[int, str, str]] = field(default_factory=list)
     stages: stages.StageLog = field(default_factory=stages.StageLog)  # per-stage samples
 
     def on_truth(self, msg: m.SimTruth) -> None:
@@ -174,6 +182,7 @@ class Observed:
         with self.lock:
             self.traps[msg.trap_id] = msg
             self.trap_commands += 1
+            self.trap_log.append((time.time_ns(), msg))
             if len(self.traps) > 4096:
                 for k in sorted(self.traps)[:1024]:
                     del self.traps[k]
@@ -187,6 +196,11 @@ class Observed:
         with self.lock:
             self.predictions.append(msg)
 
+    def on_controller_state(self, msg: m.ControllerState) -> None:
+        with self.lock:
+            self.transitions.append((time.time_ns(), msg.state, msg.reason))
+        self.states.put(msg)
+
     def on_locator_state(self, msg: m.ParticleState) -> None:
         with self.lock:
             self.states_seen.append(msg)
@@ -196,6 +210,8 @@ class Observed:
             self.truths = []
             self.predictions = []
             self.states_seen = []
+            self.trap_log = []
+            self.transitions = []
             self.trap_commands = 0
         self.stages.begin()
 
@@ -294,7 +310,7 @@ class System:
             s.declare_subscriber(k.topic("simulator", Topic.TRUTH),
                                  self._decoder(m.SimTruth, self.obs.on_truth)),
             s.declare_subscriber(k.topic("controller", Topic.STATE),
-                                 self._decoder(m.ControllerState, self.obs.states.put)),
+                                 self._decoder(m.ControllerState, self.obs.on_controller_state)),
             s.declare_subscriber(k.topic("controller", Topic.TRAP),
                                  self._decoder(m.TrapCommand, self.obs.on_trap)),
             s.declare_subscriber(k.topic("locator", Topic.PREDICTION),
@@ -537,8 +553,9 @@ def in_view(xyz_m: np.ndarray, margin_m: float = 0.005) -> bool:
 def run_trial(system: System, trial: int, seed: int, material: str, label: str,
               diameter_m: float, strategy: str, hold_s: float, timeout_s: float,
               move_to_m: np.ndarray | None = None, move_hold_s: float = 2.0,
-              move_timeout_s: float = 30.0) -> TrialRecord:
-    """One drop (and, with ``move_to_m``, one carry after the hold); module docstring."""
+              move_timeout_s: float = 30.0, trace_dir: Path | None = None) -> TrialRecord:
+    """One drop (and, with ``move_to_m``, one carry after the hold); module docstring. With
+    ``trace_dir`` the drop's time series go to a file there (:mod:`tools.trialtrace`)."""
     obs = system.obs
     t_start = time.monotonic()
     system.command("disarm")  # refused when idle already: harmless
@@ -605,6 +622,10 @@ def run_trial(system: System, trial: int, seed: int, material: str, label: str,
         n_traps = obs.trap_commands
         predictions = list(obs.predictions)
         states_seen = list(obs.states_seen)
+        trap_log, transitions = list(obs.trap_log), list(obs.transitions)
+    if trace_dir is not None:
+        write_trace(trace_dir, trial, seed,
+                    trace_document(t_drop_ns, truths, states_seen, trap_log, transitions))
     errors = locator_errors(truths, states_seen, predictions,
                             None if first_hold is None else t_drop_ns + round(
                                 (first_hold - t_drop) * 1e9), seen=in_view)
@@ -872,6 +893,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--move-timeout-s", type=float, default=30.0,
                    help="give up waiting for the arrival after this long (default 30)")
     p.add_argument("--json", required=True, help="write the records and summary here")
+    p.add_argument("--trace-dir", type=Path, default=None, metavar="DIR",
+                   help="write each drop's time series (truth, locator states, trap commands, "
+                        "controller states) to DIR/trial-N-seed-S.json (tools/trialtrace.py)")
     p.add_argument("--verbose", action="store_true", help="print processes and transitions")
     return p
 
@@ -943,7 +967,8 @@ def run(args: argparse.Namespace, scenario: Path,
                                 strategy, args.hold_s, args.timeout_s,
                                 getattr(args, "move_to_m", None),
                                 getattr(args, "move_hold_s", 2.0),
-                                getattr(args, "move_timeout_s", 30.0))
+                                getattr(args, "move_timeout_s", 30.0),
+                                getattr(args, "trace_dir", None))
                 records.append(rec)
                 system._say(f"  trial {i + 1}: {rec.outcome}")
                 progress(i + 1, args.trials, sum(r.trapped for r in records))
