@@ -60,7 +60,7 @@ def test_summary_statistics():
     assert "move" not in text and s["move"]["moves"] == 0
 
 
-def test_bad_arguments_are_refused_with_the_flag():
+def test_bad_arguments_are_refused_with_the_flag(tmp_path):
     p = build_parser()
     good = ["--scenario", str(REPO / "deploy/scenarios/ps400.toml"), "--json", "x.json"]
     assert validate(p.parse_args(good)).name == "ps400.toml"
@@ -70,6 +70,12 @@ def test_bad_arguments_are_refused_with_the_flag():
         validate(p.parse_args([*good, "--hold-s", "30", "--timeout-s", "10"]))
     with pytest.raises(ConfigError, match=r"--scenario = 'nowhere\.toml'"):
         validate(p.parse_args(["--scenario", "nowhere.toml", "--json", "x"]))
+    a_file = tmp_path / "a-file"
+    a_file.write_text("")
+    with pytest.raises(ConfigError, match=r"--trace-dir = '.*a-file/traces': cannot make"):
+        validate(p.parse_args([*good, "--trace-dir", str(a_file / "traces")]))
+    validate(p.parse_args([*good, "--trace-dir", str(tmp_path / "traces")]))
+    assert (tmp_path / "traces").is_dir()
 
 
 @pytest.mark.parametrize("scenario,contrast", [("ps400.toml", "positive"),

@@ -928,6 +928,13 @@ def validate(args: argparse.Namespace) -> Path:
             v = getattr(args, flag)
             if not (v >= 0 and math.isfinite(v)):
                 raise ConfigError(f"--{flag.replace('_', '-')} = {v}: must be finite, ≥ 0")
+    trace_dir = getattr(args, "trace_dir", None)
+    if trace_dir is not None:  # made now, so that a bad one is refused before any drop
+        try:
+            trace_dir.mkdir(parents=True, exist_ok=True)
+        except OSError as e:
+            raise ConfigError(f"--trace-dir = {str(trace_dir)!r}: cannot make the folder "
+                              f"({e.strerror or e})") from e
     path = Path(args.scenario)
     if not path.is_absolute():
         path = (Path.cwd() / path).resolve()
