@@ -21,6 +21,7 @@ from common.acoustics.traps import drive_params, synthesize
 from common.keys import Topic
 from common.rig import load_rig
 from services.simulator.client import SimulatorClient, SimulatorError
+from services.simulator.service import SimulatorConfig
 from tests.harness import RigProcesses, wait_for
 
 pytestmark = pytest.mark.integration
@@ -147,6 +148,10 @@ def test_simulator_service_end_to_end() -> None:
         assert st.state == "running"
         assert st.counters["frames_published"] >= 30 and st.counters["queries_refused"] >= 4
         assert st.counters["holograms_applied"] == 1
-        assert 0.0 < st.details["real_time_factor"] < 1.1
+        # simulated over wall time over the last ≥ 2 s: above 1 only while the physics catches
+        # up a lag, which is at most resync_s (then the clock is re-aligned), so on a loaded
+        # machine at most 1 + resync_s / 2 s; the pace itself is bench_simulator's to measure
+        bound = 1.0 + SimulatorConfig().resync_s / 2.0
+        assert 0.0 < st.details["real_time_factor"] <= bound + 1e-3
 
         assert proc.stop(signal.SIGTERM) == 0, proc.log()

@@ -35,7 +35,9 @@ more than ``max_lag_s`` late are not rendered either (``frames_late``); physics 
 skipped. If the lag still exceeds ``resync_s`` the simulated clock is re-aligned to the wall
 clock (counted as ``resyncs``, logged): simulated time then runs on from where it was, so
 holograms and frames stay consistent with each other. Status details (``lag_s``,
-``real_time_factor``) and ``SimTruth.real_time_factor`` say how far behind it is.
+``real_time_factor``: simulated over wall time over the last ≥ 2 s, restarted at a re-alignment;
+above 1 while a lag is caught up, at most 1 + resync_s / 2 s) and ``SimTruth.real_time_factor``
+say how far behind it is.
 """
 
 from __future__ import annotations
@@ -389,7 +391,9 @@ class SimulatorService(Service):
                     self.rendered.wait(self.cfg.render_wait_s)
                 next_trigger += period
                 window.append((now, clock))
-                while len(window) > 2 and window[-1][0] - window[0][0] > 2.0:
+                # the shortest run of triggers spanning ≥ 2 s of wall time (once there is one):
+                # catching up a lag ≤ resync_s then gives at most 1 + resync_s / 2 s
+                while len(window) > 2 and window[-1][0] - window[1][0] >= 2.0:
                     window.popleft()
                 if len(window) >= 2 and window[-1][0] > window[0][0]:
                     self.rtf = (window[-1][1] - window[0][1]) / (window[-1][0] - window[0][0])
@@ -399,6 +403,7 @@ class SimulatorService(Service):
                 slip = now - clock
                 origin += slip
                 wall_origin_ns += round(slip * 1e9)
+                window.clear()  # its wall times are of the old alignment: the factor restarts
                 self.error(f"{slip:.3f} s behind the wall clock: simulated clock re-aligned",
                            counter="resyncs")
                 continue
