@@ -20,6 +20,12 @@ pytestmark = pytest.mark.integration
 
 SCENARIOS = REPO / "deploy" / "scenarios"
 RIG = "move"
+# The controller's own limit on a carry (move_timeout_s, 30 s shipped). A retry catches the
+# particle lower, so a carry can be 20 mm instead of 10, and beside two busy loops on 2 cores
+# the simulated rig renders frames late and the closed-loop carrot waits for them (a PDMS
+# 700 µm carry of 21 mm had done 18.8 mm when the 30 s were up): the test is about keeping the
+# particle, not about speed, so it allows the loaded machine 90 s.
+MOVE_TIMEOUT_S = 90.0
 
 
 def carry(system: System, scenario: str, target_m: np.ndarray, first_seed: int) -> None:
@@ -28,7 +34,7 @@ def carry(system: System, scenario: str, target_m: np.ndarray, first_seed: int) 
     for k in range(3):
         rec = run_trial(system, k + 1, first_seed + k, contrast, label, diameter, "",
                         hold_s=2.0, timeout_s=20.0, move_to_m=target_m, move_hold_s=1.0,
-                        move_timeout_s=40.0)
+                        move_timeout_s=MOVE_TIMEOUT_S + 10.0)
         records.append(rec)
         if rec.trapped:
             break
@@ -60,7 +66,7 @@ def test_held_particles_are_carried_to_the_target() -> None:
     # beam traps, so the carry's speed follows the measured lag (the speed governor) and the
     # rest error found at the start and along the path is corrected
     with RigProcesses(rig_name=RIG) as rig:
-        system = System(rig, SCENARIOS / "move_ps520.toml", [])
+        system = System(rig, SCENARIOS / "move_ps520.toml", [f"move_timeout_s={MOVE_TIMEOUT_S}"])
         try:
             system.start()
             carry(system, "move_ps520.toml", np.array([0.025, 0.025, 0.040]), 41)
