@@ -403,6 +403,29 @@ def test_cache_matches_direct_evaluation() -> None:
     assert cache.anchors == 2
 
 
+def test_cache_wider_ball_and_anchor_ahead() -> None:
+    """A per-call ball of 150 µm keeps the force within 1e-2 of the direct evaluation
+    (Taylor remainder (k δ)^7 / 7! ≈ 1e-3 of the coefficients at k δ = 1.47), and a new anchor
+    goes ``ahead_m`` from the point: a point 0.1 mm along a straight path stays in the ball
+    anchored 0.12 mm ahead of its start; an ``ahead_m`` as long as the radius is refused."""
+    phases = synthesize("focus", GEOM, CENTRE, {})
+    model = PartialWaveForce(Particle(PDMS, 700e-6), MEDIUM, F_HZ)
+    cache = model.cache(GEOM, phases)
+    heading = np.array([0.0, 0.6, -0.8])
+    start = CENTRE + np.array([1e-4, 0.0, 2e-4])
+    cache.force_n(start, 150e-6, 120e-6 * heading)
+    for step_m in (0.0, 100e-6, 260e-6):
+        x = start + step_m * heading
+        f, _ = cache.force_n(x, 150e-6, 120e-6 * heading)
+        ref = model.force(GEOM, phases, x[None])[0]
+        assert np.linalg.norm(f - ref) < 1e-2 * np.linalg.norm(ref), step_m
+    assert cache.anchors == 1  # 260 µm: 120 µm behind to 140 µm past the one anchor
+    cache.force_n(start + 280e-6 * heading, 150e-6, 120e-6 * heading)
+    assert cache.anchors == 2
+    with pytest.raises(ValueError, match="ahead_m"):
+        cache.force_n(CENTRE + 1e-3, 150e-6, 150e-6 * heading)
+
+
 def test_force_models_share_one_interface() -> None:
     """Both models satisfy ForceModel; Gor'kov's is the existing gorkov_force/stiffness."""
     part = Particle(PS, 400e-6)

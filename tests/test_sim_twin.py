@@ -73,6 +73,29 @@ def test_expansion_in_transit_stays_within_5_percent() -> None:
     assert tw.field.anchors == anchors  # 140 µm travelled on one anchor
 
 
+def test_partial_wave_force_in_transit() -> None:
+    """The rig's default (partial-wave) force for a particle falling at 5 mm/s through a focus
+    stays within 1 % of the direct evaluation while it costs one anchor per ≈ 0.27 mm
+    travelled (a 150-µm ball anchored 0.12 mm ahead; at 50 µm it was one per 0.05 mm)."""
+    from common.acoustics.partialwave import PartialWaveForce
+
+    rig = load_rig()
+    assert rig.array.force_model == "partial-wave"
+    tw = Twin(rig, load_scenario(SCENARIO_DIR / "pdms700.toml", rig))
+    tw.apply_phases(synthesize("focus", tw.geom, FOCUS))
+    model = PartialWaveForce(tw.particle, rig.medium, tw.geom.frequency_hz)
+    start = FOCUS + np.array([0.0001, 0.0, 0.0015])
+    step_m = np.array([0.0, 0.0, -5e-6])  # 5 mm/s at 1 kHz
+    for i in range(400):  # 2 mm
+        x = start + i * step_m
+        f, _ = tw.field.force_n(x, tw.particle)
+        if i % 25 == 0:
+            ref = model.force(tw.geom, tw.field.phases, x[None], tw.field.amplitude_pa_m)[0]
+            assert np.linalg.norm(f - ref) < 0.01 * np.linalg.norm(ref), i
+    cache = tw.field._pw_cache
+    assert cache is not None and cache.anchors <= 2.0e-3 / 0.26e-3 + 1
+
+
 def test_array_off_particle_falls_to_bottom() -> None:
     tw = twin("pdms700", "streaming.enabled=false")
     tw.apply_phases(synthesize("focus", tw.geom, FOCUS), enabled=False)

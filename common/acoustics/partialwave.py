@@ -539,6 +539,15 @@ class PartialWaveCache:
     one small matrix-vector product plus the force sum. Leaving the ball moves the anchor. The
     directivity stays frozen at the anchor's direction within the ball (a change of
     ≤ |∂D/∂n| δ/R ≈ 0.3 % of an edge element's amplitude at 50 µm, 40 mm).
+
+    Measured against :meth:`PartialWaveForce.force` (PS 520 µm in the vortex, PDMS 700 µm in
+    the focus, the rig's array, anchors within 0.3 mm of the trap), the largest force error
+    relative to the force's scale at |δ| = 50, 100, 150, 200 µm is ≈ 5e-5, 2e-4, 3e-3, 3e-2
+    at T = 6 (the Taylor remainder takes over beyond 100 µm) and 1e-4 at 150 µm with T = 8;
+    an anchor costs ≈ 13 ms (T = 6; 16 ms at T = 8) and a step ≈ 0.09 ms on an idle core.
+    A caller may widen the ball per call (``radius_m``) and place a new anchor ahead of the
+    point (``ahead_m``), so that a moving particle crosses the ball's diameter, not its
+    radius, per anchor (the simulator does both for a particle in transit).
     """
 
     def __init__(
@@ -599,19 +608,38 @@ class PartialWaveCache:
         self._origin = x.copy()
         self.anchors += 1
 
-    def coefficients(self, x_m: np.ndarray) -> np.ndarray:
-        """Beam coefficients ((L + 2)²,) about ``x_m`` (3,), order L + 1."""
+    def coefficients(
+        self, x_m: np.ndarray, radius_m: float | None = None, ahead_m: np.ndarray | None = None
+    ) -> np.ndarray:
+        """Beam coefficients ((L + 2)²,) about ``x_m`` (3,), order L + 1.
+
+        ``radius_m`` (m) replaces the cache's ball radius for this call (the accuracy per
+        radius is in the class docstring); a new anchor, when ``x_m`` is outside the ball, goes
+        to ``x_m + ahead_m`` (m, (3,), shorter than the radius) instead of ``x_m`` itself."""
         x = np.asarray(x_m, dtype=float).reshape(3)
-        if self._origin is None or np.linalg.norm(x - self._origin) > self.radius_m:
-            self.anchor_at(x)
+        radius = self.radius_m if radius_m is None else float(radius_m)
+        if self._origin is None or np.linalg.norm(x - self._origin) > radius:
+            if ahead_m is None:
+                self.anchor_at(x)
+            else:
+                ahead = np.asarray(ahead_m, dtype=float).reshape(3)
+                if not float(np.linalg.norm(ahead)) < radius:
+                    raise ValueError(
+                        f"PartialWaveCache: ahead_m = {ahead.tolist()!r}: must be shorter than "
+                        f"the ball's radius {radius!r} m"
+                    )
+                self.anchor_at(x + ahead)
         assert self._origin is not None
         d = x - self._origin
         mono = self._weights * np.prod(d[None, :] ** self._powers, axis=1)
         return np.einsum("p,pn->n", mono, self._table)  # not BLAS (shared cores, see field.py)
 
-    def force_n(self, x_m: np.ndarray) -> tuple[np.ndarray, float]:
-        """(force (3,) N, |p| Pa at the centre) on the sphere centred at ``x_m``."""
-        a = self.coefficients(x_m)[None, : n_coefficients(self.model.order)]
+    def force_n(
+        self, x_m: np.ndarray, radius_m: float | None = None, ahead_m: np.ndarray | None = None
+    ) -> tuple[np.ndarray, float]:
+        """(force (3,) N, |p| Pa at the centre) on the sphere centred at ``x_m``
+        (``radius_m``, ``ahead_m``: as :meth:`coefficients`)."""
+        a = self.coefficients(x_m, radius_m, ahead_m)[None, : n_coefficients(self.model.order)]
         bz, bxy = _force_bilinear(a, a, self._pz, self._pxy, self._lad)
         f = np.array([bxy[0].real, bxy[0].imag, bz[0].real])
         return f, float(abs(a[0, 0]) / math.sqrt(4.0 * math.pi))

@@ -32,7 +32,9 @@ is renewed:
 
 - when |δ| > ``reanchor_m`` (50 µm: force within 2 % of ``gorkov_force``, tested), or
   > 150 µm while the particle is in transit (moving more than 2 µm per sample: within 5 %,
-  tested; a falling particle then costs ~40 anchors/s rather than ~120);
+  tested); a particle in transit gets its new anchor 0.8 of the radius *ahead* of it along
+  its last step, so that it crosses the ball's diameter rather than its radius (a particle
+  falling at 5 mm/s then costs ~20 anchors/s rather than ~120);
 - when the hologram changes;
 - when the particle has come to (near) rest, slower than ~0.1 mm/s, more than 2 µm from it,
   so that a held particle sits at the propagator's own equilibrium (tested to 5 µm).
@@ -42,7 +44,11 @@ An anchor costs ~1 ms; a step ~0.1 ms (on an idle core).
 ``force_model="partial-wave"`` (default ``"gorkov"``) takes the force from
 ``common.acoustics.partialwave`` instead (valid at the particles' ka = 2-3.4): one
 ``PartialWaveForce`` per particle and, per hologram, its ``PartialWaveCache`` (beam coefficients
-at an anchor, Taylor-translated within 50 µm; ``python -m tools.forcecheck --bench`` times it).
+at an anchor, Taylor-translated; ``python -m tools.forcecheck --bench`` times it). Its anchor
+costs ~13 ms, so the ball is 100 µm (force within 2e-4 of the direct evaluation) and 150 µm in
+transit (within 3e-3), with the same anchor-ahead rule: a 5-mm/s fall costs ~20 anchors/s
+(0.25 s of CPU per simulated second) instead of ~110 at 50 µm (1.4 s: the twin fell behind the
+wall clock during every catch and carry).
 """
 
 from __future__ import annotations
@@ -70,6 +76,9 @@ REANCHOR_FAST_M = 150e-6  # ball radius for a particle in transit (force within 
 FAST_STEP_M = 2e-6  # moved more than this since the last sample: in transit (≳ 2 mm/s at 1 kHz)
 REFINE_M = 2e-6  # a particle at rest this far from the anchor gets an exact anchor
 AT_REST_M = 1e-7  # moved less than this since the last sample (≈ 0.1 mm/s at 1 kHz): at rest
+AHEAD_FRACTION = 0.8  # a particle in transit is re-anchored this fraction of the radius ahead
+PW_RADIUS_M = 100e-6  # partial-wave cache ball (force within 2e-4, partialwave.py)
+PW_RADIUS_TRANSIT_M = 150e-6  # ... for a particle in transit (within 3e-3)
 
 
 # The six independent Hessian entries in the order the moment matrix holds them.
@@ -223,17 +232,27 @@ class AppliedField:
         s[4:] *= -1.0  # ∇∇ e^{−ikr} ≈ −k² n nᵀ e^{−ikr}
         return s
 
+    def _motion(self, x: np.ndarray) -> tuple[np.ndarray | None, bool]:
+        """(the unit direction of the step from the last sample if the particle is in transit,
+        moving more than FAST_STEP_M since it, else None; whether it moved less than
+        AT_REST_M) for the sample at ``x``; remembers ``x`` as the last sample."""
+        last, self._last_x = self._last_x, x.copy()
+        if last is None:
+            return None, False
+        step_m = x - last
+        moved = float(np.linalg.norm(step_m))
+        return (step_m / moved if moved > FAST_STEP_M else None), moved < AT_REST_M
+
     def sample(self, x_m: np.ndarray) -> FieldSample:
         """p, ∇p, ∇∇p at ``x_m`` (3,) from the cached expansion (module docstring)."""
         x = np.asarray(x_m, dtype=float)
         a = self._anchor
         dist = np.inf if a is None else float(np.linalg.norm(x - a.origin_m))
-        moved = np.inf if self._last_x is None else float(np.linalg.norm(x - self._last_x))
-        at_rest = moved < AT_REST_M
-        radius = self.reanchor_fast_m if FAST_STEP_M < moved < np.inf else self.reanchor_m
-        self._last_x = x.copy()
+        heading, at_rest = self._motion(x)
+        radius = self.reanchor_m if heading is None else self.reanchor_fast_m
         if a is None or dist > radius or (at_rest and dist > REFINE_M):
-            a = self._anchor = self._make_anchor(x)
+            ahead = 0.0 if heading is None else AHEAD_FRACTION * radius * heading
+            a = self._anchor = self._make_anchor(x + ahead)
         s = self._expansion(a, x - a.origin_m) + a.correction
         hess = np.empty((3, 3), dtype=complex)
         for j, (i, k) in enumerate(_HESS_PAIRS):
@@ -261,4 +280,7 @@ class AppliedField:
         cache = self._pw_cache
         if cache is None or cache.model is not model:
             cache = self._pw_cache = model.cache(self.geom, self.phases, self.amplitude_pa_m)
-        return cache.force_n(x)
+        heading, _ = self._motion(x)
+        if heading is None:
+            return cache.force_n(x, PW_RADIUS_M)
+        return cache.force_n(x, PW_RADIUS_TRANSIT_M, AHEAD_FRACTION * PW_RADIUS_TRANSIT_M * heading)
