@@ -280,11 +280,13 @@ def watch(system: FailoverSystem, ref: np.ndarray, since_ns: int, seconds: float
     return disp, gap, on
 
 
-def resumed_holding(system: FailoverSystem, trap_id: int, attempts: int, process: str) -> bool:
+def resumed_holding(system: FailoverSystem, trap_id: int, attempts: int, process: str,
+                    since_ns: int = 0) -> bool:
     """The controller holds the same catch again (trap ``trap_id`` or a re-aim of it, the same
-    attempt) and reports nothing about ``process``."""
+    attempt) and reports nothing about ``process``, in a state stamped at or after
+    ``since_ns`` (a restarted controller's own, not the last one its predecessor sent)."""
     st = system.state()
-    if (st is None or st.state != "holding" or st.trap_id < trap_id
+    if (st is None or st.t_ns < since_ns or st.state != "holding" or st.trap_id < trap_id
             or st.attempts != attempts):
         return False
     name = process.replace("-", " ")
@@ -306,10 +308,13 @@ def kill_case(system: FailoverSystem, case: str, victims: list[str], watch_s: fl
         system.kill(v)
     disp, gap, on = watch(system, ref, t_kill, watch_s, trap_id)
     restart_s = 0.0
+    t_restart_ns = time.time_ns()
     for v in victims:
         restart_s += system.restart(v, *(extra if v == victims[-1] else ()))
     t_alive = time.monotonic()
-    ok = wait_until(lambda: resumed_holding(system, trap_id, attempts, victims[-1]),
+    # a restarted controller has resumed when it says so itself
+    since_ns = t_restart_ns if "controller" in victims else 0
+    ok = wait_until(lambda: resumed_holding(system, trap_id, attempts, victims[-1], since_ns),
                     resume_s + 10.0)
     t_res = time.monotonic() - t_alive if ok else None
     seen = system.states_since(t_kill)
