@@ -2,7 +2,9 @@
 
 from __future__ import annotations
 
+import contextlib
 import math
+import queue
 import time
 
 import cv2
@@ -126,14 +128,30 @@ def test_camera_service_publishes_detections_with_t_dip():
             payload, enc = m.encode(msg)
             pub.put(payload, encoding=enc)
 
-        # the first frame (empty) seeds the background model
-        send(frame_message("H", empty, 1))
-        first = get_queue(det_q, 20, "detection of the empty frame")
-        assert not first.found and first.u is None and first.trace.trigger_id == 1
+        # the first frame (empty) seeds the background model. It is sent again (triggers
+        # 1, 2, ...) until its detection comes back: the camera publishes one detection per
+        # frame, and this process's subscription may not have reached it when it processed
+        # the first (beside two busy loops the only one was lost)
+        first = None
+        for trigger in range(1, 21):
+            send(frame_message("H", empty, trigger))
+            with contextlib.suppress(queue.Empty):
+                first = det_q.get(timeout=1.0)
+                break
+        assert first is not None, "no detection of the empty frame within 20 s"
+        assert not first.found and first.u is None and 1 <= first.trace.trigger_id <= trigger
+
+        def detection_of(k: int) -> m.Detection:
+            """The detection of trigger ``k`` (those of empty frames resent before it are
+            passed over)."""
+            while (det := get_queue(det_q, 20, f"detection of frame {k}")).trace.trigger_id < k:
+                assert not det.found
+            return det
+
         errs = []
-        for k, (_, image, truth) in enumerate(frames, start=2):
+        for k, (_, image, truth) in enumerate(frames, start=trigger + 1):
             send(frame_message("H", image, k))
-            det = get_queue(det_q, 20, f"detection of frame {k}")
+            det = detection_of(k)
             assert det.trace.trigger_id == k and det.camera == "H"
             assert det.found, det
             errs.append(math.hypot(det.u - truth.u, det.v - truth.v))
@@ -156,7 +174,8 @@ def test_camera_service_publishes_detections_with_t_dip():
                                   trace=frame_message("H", empty, 1).trace)
         more = list(falling_track(cam, RIG, 14))[6:]
         req = None
-        for k, (_, image, truth) in enumerate(more, start=10):
+        first_roi = k + 1
+        for k, (_, image, truth) in enumerate(more, start=first_roi):
             payload, enc = m.encode(tracked)
             state_pub.put(payload, encoding=enc)
             if req is None:
@@ -167,7 +186,7 @@ def test_camera_service_publishes_detections_with_t_dip():
                 msg = frame_message("H", np.ascontiguousarray(win), k)
                 msg.offset_u, msg.offset_v = req.offset_u, req.offset_v
             send(msg)
-            det = get_queue(det_q, 20, f"detection of frame {k}")
+            det = detection_of(k)
             assert det.found and math.hypot(det.u - truth.u, det.v - truth.v) < 0.5, det
             if req is not None:
                 assert req.offset_u <= det.u < req.offset_u + req.width
@@ -179,7 +198,7 @@ def test_camera_service_publishes_detections_with_t_dip():
 
         # a frame that does not fit the sensor and an undecodable payload are refused and
         # counted
-        bad = frame_message("H", np.zeros((100, 120), np.uint8), 50)
+        bad = frame_message("H", np.zeros((100, 120), np.uint8), k + 1)
         bad.offset_u = W - 60
         send(bad)
         pub.put(b"\x93garbage", encoding=m.ENCODING_PREFIX + "CameraFrame/1")
@@ -191,8 +210,8 @@ def test_camera_service_publishes_detections_with_t_dip():
         # no frames for longer than frame_timeout_s: reported; frames again: running
         wait_for(lambda: rig.status("camera", "H").state == "no frames", timeout=10,
                  what="state 'no frames'")
-        send(frame_message("H", frames[-1][1], 60))
-        assert get_queue(det_q, 20, "detection after the gap").trace.trigger_id == 60
+        send(frame_message("H", frames[-1][1], k + 2))
+        assert get_queue(det_q, 20, "detection after the gap").trace.trigger_id == k + 2
         status = rig.status("camera", "H")
         assert status.state == "running" and status.details["connected"]
         assert status.counters["frames"] >= 8

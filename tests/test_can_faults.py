@@ -10,7 +10,6 @@ import time
 
 import can
 import numpy as np
-import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
@@ -249,8 +248,13 @@ def test_the_link_reports_the_stamp_each_frame_went_to_the_bus_with() -> None:
     link._lag_ns = 5_000_000  # the link's clock 5 ms behind: the thread was off the CPU
     before = time.time()
     link.send(Frame(0x123, b"\x01"))
+    after = time.time()
     sent = link.bus.sent[-1]
     assert link.last_stamp_s == sent.timestamp
-    assert sent.timestamp == pytest.approx(before - 5e-3, abs=2e-3)
+    # the stamp is the wall clock at the send less the link's lag (which a preemption of this
+    # thread before the send may have grown: compare with the lag it had, not with 5 ms)
+    lag_s = link._lag_ns * 1e-9
+    assert lag_s >= 5e-3
+    assert before - 1e-6 <= sent.timestamp + lag_s <= after + 1e-6
     link.send(Frame(0x124, b"\x02"), stamp_s=1234.5)
     assert link.last_stamp_s == 1234.5
