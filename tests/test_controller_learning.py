@@ -13,7 +13,7 @@ import pytest
 from common import messages as m
 from common.acoustics.plan import rest_height_prior_m
 from services.controller.config import ControllerConfig
-from services.controller.learning import zone_offset
+from services.controller.learning import relaxation_rest, zone_offset
 from services.controller.machine import HOLDING, TrappingMachine
 from tests.test_controller_machine import RIG, acquire, apply, arm, machine, now, pstate
 
@@ -181,6 +181,57 @@ def test_a_slow_plant_does_not_make_it_overshoot_or_oscillate(tau_s):
     assert np.all(np.diff(offsets) >= -1e-12), "the offset reversed: oscillation"
     # ... and gets there (within the dead band and the plant's remaining creep)
     assert offsets[-1] == pytest.approx(b[2], abs=2 * band)
+
+
+def test_relaxation_rest_finds_where_a_creeping_particle_will_stop():
+    """p(t) = p∞ + B e^{−t/τ} sampled at 15 frames/s for 0.7 s with 3 µm of noise: the fit's
+    p∞ is within 30 µm for τ = 0.2-0.6 s, where the mean of the last four states is 40-330 µm
+    short; a particle at rest gives its mean (or None: the caller keeps its mean); too few
+    states, or a τ longer than the states' span (a decay not yet seen: it cannot be told from
+    a drift), give None."""
+    rng = np.random.default_rng(3)
+    t = np.arange(0.0, 0.7, 1 / 15)
+    p_inf = np.array([0.0187, 0.0139, 0.0480])
+    step = np.array([0.0, 2e-4, -6e-4])
+    for tau in (0.2, 0.4, 0.6):
+        p = p_inf - np.outer(np.exp(-t / tau), step) + rng.normal(0.0, 3e-6, (t.size, 3))
+        fit = relaxation_rest(t, p)
+        assert fit is not None, tau
+        assert np.linalg.norm(fit[0] - p_inf) < 30e-6, (tau, fit)
+        assert fit[1] == pytest.approx(tau, rel=0.35)
+        assert np.linalg.norm(p[-4:].mean(axis=0) - p_inf) > 35e-6
+    still = p_inf + rng.normal(0.0, 3e-6, (t.size, 3))
+    fit = relaxation_rest(t, still)
+    assert fit is None or np.linalg.norm(fit[0] - p_inf) < 6e-6  # None: the caller's mean
+    assert relaxation_rest(t[:5], still[:5]) is None
+    slow = p_inf - np.outer(np.exp(-t / 3.0), step)
+    assert relaxation_rest(t, slow) is None
+
+
+def test_extrapolating_the_creep_measures_the_rest_error_without_the_creep_counted_twice():
+    """A soft trap (τ = 0.5 s, like PDMS 500 µm 10 mm off the axis under the focus): each
+    unclamped update is gain × the rest error it measured. With the rest point extrapolated
+    from the creep that error is within 10 % (+ 5 µm) of the true remaining error b − offset;
+    the plain mean of at-rest states, taken while the particle still creeps, overstates it by
+    more (the creep the last step already corrected, counted again: in the loop the particle
+    then came to rest 0.1-0.15 mm past its target)."""
+    b = np.array([0.0, 0.0, 6e-4])
+    worst = {}
+    for extrapolate in (True, False):
+        mc, _target, tid = held(b, learn_extrapolate=extrapolate)
+        offsets = np.array(run_lagging(mc, b, tid, 15 * 8, 0.5))[:, 2]
+        assert np.all(offsets <= b[2] + mc.cfg.learn_deadband_m)
+        changes = [(offsets[i - 1], offsets[i]) for i in range(1, len(offsets))
+                   if offsets[i] != offsets[i - 1]]
+        rel = [abs((new - old) / mc.cfg.learn_gain - (b[2] - old)) / (b[2] - old)
+               for old, new in changes
+               if new - old < mc.cfg.learn_max_step_m - 1e-9 and b[2] - old > 5e-5]
+        assert rel, changes
+        worst[extrapolate] = max(rel)
+        if extrapolate:
+            assert mc.learn_extrapolated >= 1
+    assert worst[True] < 0.1, worst
+    assert worst[False] > worst[True], worst
 
 
 # -- a beam trap under the partial-wave model: the particle rests mm above the centre ---------

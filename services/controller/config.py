@@ -287,6 +287,10 @@ class ControllerConfig:
     # still creeping toward its new rest point would be corrected twice and overshoot).
     learn_follow_tolerance: float = 0.1
     learn_follow_timeout_s: float = 5.0
+    # The rest point of an update is where the particle will stop, extrapolated from its creep
+    # since the trap settled (learning.relaxation_rest: p(t) = p∞ + B e^{−t/τ}, τ = 3πμd / K),
+    # when that creep shows its decay; else the mean of the learn_samples states.
+    learn_extrapolate: bool = True
 
     # Failures (docs/safety.md). A held particle keeps its trap through the loss of a
     # dependency (locator, hologram, gateway: state unchanged, ``degraded`` says what is

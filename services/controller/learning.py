@@ -106,6 +106,54 @@ class Follow:
                       trap_id)
 
 
+#: Relaxation times tried by :func:`relaxation_rest` (s): 0.05-5 s, log-spaced. The overdamped
+#: particle's τ = 3πμd / K spans PS 400 µm in the octahedron (~0.04 s) to PDMS 400-500 µm
+#: 10 mm off the axis under the focus (K_z ≈ 9-11 µN/m: 0.4-0.5 s, ≈ 1 s through the
+#: locator's filter).
+RELAX_TAUS_S = np.geomspace(0.05, 5.0, 48)
+RELAX_MIN_SAMPLES = 6
+
+
+def relaxation_rest(t_s: np.ndarray, pos_m: np.ndarray,
+                    taus_s: np.ndarray = RELAX_TAUS_S) -> tuple[np.ndarray, float] | None:
+    """Where a particle creeping toward its rest point will stop (m, (3,)) and the relaxation
+    time (s), from its positions ``pos_m`` (n, 3) at times ``t_s`` (n,) since its trap last
+    changed; None if there is too little to tell.
+
+    Why: after a correction the particle follows its trap with τ = 3πμd / K (Stokes drag over
+    the trap's stiffness; its inertia, ρ d² / 18μ ≈ 15 ms, is negligible), and where K is
+    weak the creep is slower than the rest speed, so the mean of "at rest" states is a point it
+    has not reached yet: correcting that error again makes it overshoot (PDMS 500 µm 10 mm off
+    the axis: 0.5-1 mm/s of creep, 0.1-0.19 mm under its target after 3 s). The overdamped
+    particle in a harmonic well approaches p∞ as p(t) = p∞ + B e^{−(t − t_n)/τ}. For each τ of
+    a log grid the six numbers p∞, B are a linear least-squares fit; the τ of the least
+    residual wins. None when there are fewer than :data:`RELAX_MIN_SAMPLES` states or the
+    best τ exceeds the states' time span: the decay has not been seen, and a slow approach
+    cannot be told from a drift (then the caller keeps its plain mean)."""
+    t = np.asarray(t_s, dtype=float)
+    p = np.asarray(pos_m, dtype=float)
+    n = t.shape[0]
+    if n < RELAX_MIN_SAMPLES or p.shape != (n, 3):
+        return None
+    span = float(t[-1] - t[0])
+    if not span > 0.0:
+        return None
+    best: tuple[float, np.ndarray, float] | None = None
+    for tau in taus_s:
+        # e^{−(t − t_n)/τ}: 1 at the last state, growing back in time (capped: far back the
+        # term is the start of the approach, which the fit then need not follow exactly)
+        basis = np.column_stack([np.ones(n), np.exp(np.minimum((t[-1] - t) / tau, 50.0))])
+        coef, *_ = np.linalg.lstsq(basis, p, rcond=None)
+        resid = float(np.sum((basis @ coef - p) ** 2))
+        if best is None or resid < best[0]:
+            best = (resid, coef[0], float(tau))
+    assert best is not None
+    _, rest, tau = best
+    if tau > span:
+        return None
+    return rest, tau
+
+
 def zone_offset(position_m: np.ndarray, expected_m: np.ndarray, below_m: float,
                 above_m: float) -> np.ndarray:
     """The particle's offset (m) from the nearest point of the vertical segment from

@@ -80,7 +80,7 @@ from services.controller.config import (
     TRAP_OF_MATERIAL,
     ControllerConfig,
 )
-from services.controller.learning import Follow, learn_step
+from services.controller.learning import Follow, learn_step, relaxation_rest
 from services.controller.strategy import (
     Latency,
     Strategy,
@@ -93,6 +93,7 @@ STAGE = "controller"  # the stamp the timing service measures t_trans from
 
 IDLE, ARMED, ACQUIRING, PLACING = "idle", "armed", "acquiring", "placing"
 CONFIRMING, HOLDING, LOST, FAILED, FAULT = "confirming", "holding", "lost", "failed", "fault"
+_CREEP_MAX_STATES = 90  # the creep's fit looks at most this far back (6 s at 15 frames/s)
 MANUAL = "manual"  # a trap the operator placed by hand (``trap`` command)
 MOVING = "moving"  # carrying a held particle (``move`` command)
 STATES = (IDLE, ARMED, ACQUIRING, PLACING, CONFIRMING, HOLDING, MOVING, LOST, FAILED, FAULT,
@@ -213,6 +214,10 @@ class TrappingMachine:
         self.rest_offset = np.zeros(3)
         self.learn_ready_ns = 0  # the applied trap has settled from then on
         self.learn_buf: list[np.ndarray] = []
+        # every stereo state (capture time s, position m) since the applied trap settled: the
+        # creep toward the rest point that learning.relaxation_rest extrapolates
+        self.creep: list[tuple[float, np.ndarray]] = []
+        self.learn_extrapolated = 0  # updates whose rest point came from the creep's fit
         self.learn_follow: Follow | None = None  # the last correction the particle must follow
         self.learn_updates = 0
         self.learn_clamps = 0
@@ -274,6 +279,7 @@ class TrappingMachine:
             "target_m": None if self.target_m is None else self.target_m.tolist(),
             "rest_offset_m": self.rest_offset.tolist(), "rest_learning": self.cfg.rest_learning,
             "learn_updates": self.learn_updates, "learn_clamps": self.learn_clamps,
+            "learn_extrapolated": self.learn_extrapolated,
             "drive_scale": self.drive_scale, "drive_changes": self.drive_changes,
             "degraded": {name: {"since_ns": since, "why": why}
                          for name, (since, why) in sorted(self.degraded.items())},
@@ -437,6 +443,7 @@ class TrappingMachine:
         self.rest_offset = np.array([0.0, 0.0, self.cfg.rest_prior_m(
             self.plan_as, self.rig.array.force_model)]) if self.plan_as else np.zeros(3)
         self.learn_buf = []
+        self.creep = []
         self.learn_follow = None
         # the drive this particle was last weakened to in this trap kind (a retry keeps it:
         # the same particle, the same balance of push and restoring force)
@@ -851,6 +858,10 @@ class TrappingMachine:
                 or self.target_m is None or not self._settled()
                 or trap.kind != self.kind or now_ns < self.learn_ready_ns):
             return
+        t_s = (st.trace.capture_ns or st.t_ns or now_ns) * 1e-9
+        if cfg.learn_extrapolate and (not self.creep or t_s > self.creep[-1][0]):
+            self.creep.append((t_s, np.asarray(st.position_m, float)))
+            del self.creep[:-_CREEP_MAX_STATES]
         if float(np.linalg.norm(st.velocity_m_s)) >= cfg.rest_speed_m_s:
             self.learn_buf = []  # only a particle at rest tells where it rests
             return
@@ -859,6 +870,16 @@ class TrappingMachine:
             return
         rest = np.mean(self.learn_buf, axis=0)
         self.learn_buf = []
+        # still creeping toward its rest point (slower than the rest speed): where it will
+        # stop, not where it is (learning.relaxation_rest)
+        fit = relaxation_rest(np.array([c[0] for c in self.creep]),
+                              np.array([c[1] for c in self.creep])) if self.creep else None
+        creep_note = ""
+        if fit is not None:
+            creep_note = (f"; {_mm(float(np.linalg.norm(fit[0] - rest)))} past the mean, "
+                          f"from the creep, τ {fit[1]:.2f} s")
+            rest = fit[0]
+            self.learn_extrapolated += 1
         height = float(rest[2] - trap.position_m[2])
         # lifted far above the centre: the drive is too strong for this particle, and the
         # diverging beam up there hardly moves with the centre (a ρ 1020 kg/m³ bead of 300 µm
@@ -890,8 +911,9 @@ class TrappingMachine:
         tid = self.current.trap_id
         self.learn_follow = (Follow(rest + step, step, now_ns, tid) if follow is None
                              else follow.after(how, rest, step, now_ns, tid))
+        self.creep = []
         out.notes.append(f"rest offset learned: {_mm(self.rest_offset)} (rest error "
-                         f"{_mm(float(np.linalg.norm(e)))})")
+                         f"{_mm(float(np.linalg.norm(e)))}{creep_note})")
 
     def _refuse(self, why: str, out: Output) -> Output:
         self.last_refusal = why
@@ -1070,6 +1092,7 @@ class TrappingMachine:
                 self.carrier.applied(ev.trap_id, ev.t_tx_start_ns, ev.t_commit_ns)
             self.learn_ready_ns = now_ns + round(self.cfg.learn_settle_s * 1e9)
             self.learn_buf = []
+            self.creep = []
         return out
 
     def dependency(self, service: str, alive: bool, now_ns: int) -> Output:
