@@ -325,10 +325,14 @@ class Console:
         follower.start()
         # A controller that already holds publishes it only every state_period_s: ask now.
         details = self.controller_state()
-        if details is not None and details.get("state") in ("holding", "failed"):
-            result.update({"event": "state", "state": details["state"],
+        if details is not None and (details.get("state") in ("holding", "failed")
+                                    or "state" not in result):
+            # the state now (unless a published one came first): what a timeout reports when
+            # no state is published within it (the period is state_period_s, 1 s shipped)
+            result.update({"event": "state", "state": details.get("state", "?"),
                            "reason": details.get("reason", ""), "t": time.time()})
-            stop.set()
+            if details.get("state") in ("holding", "failed"):
+                stop.set()
         elif details is None and not stop.is_set():
             stop.set()
             follower.join(5)
