@@ -287,10 +287,14 @@ class ControllerConfig:
     # still creeping toward its new rest point would be corrected twice and overshoot).
     learn_follow_tolerance: float = 0.1
     learn_follow_timeout_s: float = 5.0
-    # The rest point of an update is where the particle will stop, extrapolated from its creep
-    # since the trap settled (learning.relaxation_rest: p(t) = p∞ + B e^{−t/τ}, τ = 3πμd / K),
-    # when that creep shows its decay; else the mean of the learn_samples states.
-    learn_extrapolate: bool = True
+    # With learn_extrapolate the rest point of an update is where the particle will stop,
+    # extrapolated from its creep since the trap settled (learning.relaxation_rest: p(t) = p∞ +
+    # B e^{−t/τ}, τ = 3πμd / K) when that creep shows its decay (and such an update does not
+    # wait for the follow check); else the mean of the learn_samples states. Off by default:
+    # on 16 paired PDMS 500 µm drops released 1-13 mm off the axis it took the median error at
+    # 3 s from 0.061 to 0.047 mm (no longer under the target) but left 12 of 16 within 0.1 mm
+    # against 13 (docs/results.md, tenth session).
+    learn_extrapolate: bool = False
 
     # Failures (docs/safety.md). A held particle keeps its trap through the loss of a
     # dependency (locator, hologram, gateway: state unchanged, ``degraded`` says what is

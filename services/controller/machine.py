@@ -892,7 +892,11 @@ class TrappingMachine:
         follow = self.learn_follow  # learning.py: has it followed the last correction?
         if follow is not None and follow.trap_id != trap.trap_id:
             follow = None  # another trap since (a carry, a resume): no correction to follow
-        how = "timeout" if follow is None else follow.followed(
+        # the follow check keeps a correction from being taken mid-creep; a rest point fitted
+        # from the creep is where the particle will stop, followed or not (under a beam trap
+        # the rest is not rigid: PDMS 500 µm off the axis stopped 40-60 µm short of where a
+        # rigid step put it, and the check then waited learn_follow_timeout_s for it)
+        how = "timeout" if follow is None else "arrived" if fit is not None else follow.followed(
             rest, now_ns, cfg.learn_follow_tolerance, cfg.learn_follow_timeout_s,
             cfg.learn_deadband_m)
         if not how:
