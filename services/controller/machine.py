@@ -93,7 +93,6 @@ STAGE = "controller"  # the stamp the timing service measures t_trans from
 
 IDLE, ARMED, ACQUIRING, PLACING = "idle", "armed", "acquiring", "placing"
 CONFIRMING, HOLDING, LOST, FAILED, FAULT = "confirming", "holding", "lost", "failed", "fault"
-_CREEP_MAX_STATES = 90  # the creep's fit looks at most this far back (6 s at 15 frames/s)
 MANUAL = "manual"  # a trap the operator placed by hand (``trap`` command)
 MOVING = "moving"  # carrying a held particle (``move`` command)
 STATES = (IDLE, ARMED, ACQUIRING, PLACING, CONFIRMING, HOLDING, MOVING, LOST, FAILED, FAULT,
@@ -102,6 +101,7 @@ TRAPPING = (PLACING, CONFIRMING, HOLDING, MOVING)  # a trap is (being) placed fo
 HELD = (CONFIRMING, HOLDING, MOVING)  # the particle is in the trap's zone
 ARMED_STATES = (ARMED, ACQUIRING, PLACING, CONFIRMING, HOLDING, MOVING)
 OFF_PATH = ("hologram", "gateway")  # services an "off" command must pass to reach the array
+_CREEP_MAX_STATES = 90  # learn_extrapolate's fit looks at most this far back (6 s at 15 fps)
 
 
 @dataclass
@@ -858,7 +858,7 @@ class TrappingMachine:
                 or self.target_m is None or not self._settled()
                 or trap.kind != self.kind or now_ns < self.learn_ready_ns):
             return
-        t_s = (st.trace.capture_ns or st.t_ns or now_ns) * 1e-9
+        t_s = (st.t_ns or now_ns) * 1e-9  # the capture time of the state's trigger
         if cfg.learn_extrapolate and (not self.creep or t_s > self.creep[-1][0]):
             self.creep.append((t_s, np.asarray(st.position_m, float)))
             del self.creep[:-_CREEP_MAX_STATES]
