@@ -22,6 +22,7 @@ from services.controller.machine import (
     IDLE,
     LOST,
     PLACING,
+    Output,
     TrappingMachine,
     override_config,
 )
@@ -90,8 +91,9 @@ def acquire(mc: TrappingMachine, first: int = 1, pos=CENTRE, vel=FALL) -> list[m
     return traps
 
 
-def apply(mc: TrappingMachine, cmd: m.TrapCommand, t_ns: int) -> None:
-    mc.applied_event(m.Applied(trap_id=cmd.trap_id, ok=True, enabled=cmd.kind != "off",
+def apply(mc: TrappingMachine, cmd: m.TrapCommand, t_ns: int) -> Output:
+    """The gateway's report that ``cmd`` was committed at ``t_ns``; the machine's reply."""
+    return mc.applied_event(m.Applied(trap_id=cmd.trap_id, ok=True, enabled=cmd.kind != "off",
                                t_tx_start_ns=t_ns, t_commit_ns=t_ns, trace=cmd.trace), t_ns)
 
 

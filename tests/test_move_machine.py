@@ -108,12 +108,19 @@ def run_move(mc: TrappingMachine, start: np.ndarray, tid: int, tau_s: float = 0.
     next_frame = t
     while t < end and mc.state == MOVING:
         t += round(dt * 1e9)
+        outs = []
         while on_wire is not None and on_wire[0] <= t:
             done_ns, applied = on_wire
-            apply(mc, applied, done_ns)
             on_wire = None
             if waiting is not None:  # the next goes on the wire as the last commits
                 on_wire, waiting = (done_ns + round(t_trans_s * 1e9), waiting), None
+            reply = apply(mc, applied, done_ns)  # the next step may come with the report
+            for cmd in reply.traps:
+                traps.append(cmd)
+                if on_wire is None:
+                    on_wire = (done_ns + round(t_trans_s * 1e9), cmd)
+                else:
+                    waiting = cmd
         if applied is not None:
             err = rest_error_m(applied.position_m) if callable(rest_error_m) else rest_error_m
             rest = applied.position_m + np.asarray(err, float)
@@ -121,7 +128,7 @@ def run_move(mc: TrappingMachine, start: np.ndarray, tid: int, tau_s: float = 0.
         path.append(p.copy())
         if applied_log is not None:
             applied_log.append(start if applied is None else applied.position_m)
-        outs = [mc.tick(t)]
+        outs.append(mc.tick(t))
         if t >= next_frame:
             next_frame += FRAME_NS
             tid += 1
@@ -409,7 +416,8 @@ def test_a_particle_resting_off_its_trap_is_carried_onto_the_path_and_the_target
     off = [Path(np.array([start, target])).project(q)[1] for q in path]
     assert max(off) < 5e-5
     assert np.linalg.norm(path[-1] - target) <= mc.cfg.move_arrive_m  # arrived on it
-    np.testing.assert_allclose(traps[-1].position_m, target - eps)  # aimed ε short
+    # aimed ε short (turned with the focus's axis, 8 mm off the array's: 0.04 mm here)
+    np.testing.assert_allclose(traps[-1].position_m, target - eps, atol=5e-5)
 
 
 def test_a_rest_error_that_changes_along_the_path_is_tracked_and_the_target_reached():
@@ -519,3 +527,65 @@ def test_a_carry_along_z_follows_the_rest_height_s_depth_slope():
     assert mc.state == HOLDING and "arrived" in mc.reason, mc.reason
     assert min(q[2] for q in path) >= target[2] - 1e-4  # never more than 0.1 mm past it
     assert "0 end corrections" in mc.reason
+
+
+def test_the_next_step_goes_out_with_the_report_that_the_last_was_applied():
+    """A carry's step period is the transfer plus the loop's turn-around: the next step is
+    commanded in reply to the gateway's report, not on the controller's next 20-ms tick, so
+    the trap moves one step per transfer (the governor's ceiling is that rate)."""
+    mc, cmd, tid = held_machine("negative")
+    start = cmd.position_m
+    st = move(mc, start + np.array([0.0, 0.008, 0.0]), now(tid))
+    assert isinstance(st, m.ControllerState) and st.state == MOVING
+    t = now(tid) + 100_000_000
+    first = mc.tick(t).traps
+    assert len(first) == 1
+    t += 81_000_000  # its transfer ends between two ticks
+    seen = pstate(tid + 1, start, (0, 0, 0))
+    mc.particle(m.ParticleState(position_m=start.copy(), velocity_m_s=np.zeros(3),
+                                covariance=seen.covariance, t_ns=t - 5_000_000,
+                                trace=seen.trace), t - 4_000_000)
+    reply = apply(mc, first[0], t)
+    assert len(reply.traps) == 1 and reply.traps[0].trap_id > first[0].trap_id
+    assert mc.tick(t + 1_000_000).traps == []  # and the tick does not send it again
+
+
+@pytest.mark.parametrize("follows", [True, False])
+def test_the_rest_offset_turns_with_the_beam_of_a_carried_focus(follows):
+    """Under a focus steered off the array's axis the particle rests along the tilted beam and
+    is pushed out by the weight's share across it (common.acoustics.beam). The plant here
+    does: 3 mm up the beam's axis, κ = W/K = 0.8 mm. Caught and held 8 mm off the array's
+    axis (the beam tilted 3.4°) and carried 8 mm to it, the controller that turns the offset
+    with the beam, and reads κ from where the particle rested at the start, aims the last step
+    so that it rests on the target and arrives with no re-aim at the end; keeping the offset
+    as learned, the last step rests it (3 + 0.8) mm × sin 3.4° ≈ 0.22 mm past the target (in
+    the twin: PDMS 700 µm, 0.3 mm, and 0.7 s of a 6-s carry to re-aim)."""
+    from common.acoustics.beam import beam_axis
+
+    mc = machine(confirm_s=0.2, rest_follows_beam=follows)
+    geom = mc.geom
+
+    def rest_error(centre_m: np.ndarray) -> np.ndarray:  # 3 mm up the beam, κ 0.8 mm
+        b = beam_axis(geom, centre_m)
+        return 3.0e-3 * b - 0.8e-3 * (np.array([0.0, 0.0, 1.0]) - b[2] * b)
+
+    arm(mc, "negative")
+    (cmd,) = acquire(mc, pos=CENTRE + np.array([0.0, -0.008, 0.0]))
+    apply(mc, cmd, now(3))
+    start = cmd.position_m + rest_error(cmd.position_m)
+    hold_sequence(mc, 4, 6, start)
+    assert mc.state == HOLDING
+    tid = 10
+    target = start + np.array([0.0, 0.008, 0.0])
+    move(mc, target, now(tid))
+    _, traps = run_move(mc, start, tid, tau_s=0.05, frames=400, rest_error_m=rest_error)
+    assert mc.state == HOLDING and "arrived" in mc.reason, mc.reason
+    fixes = int(mc.reason.split(" re-plans, ")[1].split()[0])
+    last_carried = traps[-1 - fixes]  # the carry's last step, before any re-aim at the end
+    rest_there = last_carried.position_m + rest_error(last_carried.position_m)
+    miss = float(np.linalg.norm(rest_there - target))
+    if follows:
+        assert fixes == 0 and miss < 2e-5
+        assert mc.offset_kappa == pytest.approx(0.8e-3, rel=1e-6)
+    else:
+        assert 1.9e-4 < miss < 2.6e-4

@@ -295,6 +295,10 @@ class ControllerConfig:
     # 3 s from 0.061 to 0.047 mm (no longer under the target) but left 12 of 16 within 0.1 mm
     # against 13 (docs/results.md, tenth session).
     learn_extrapolate: bool = False
+    # A beam trap (vortex, focus) placed at another point gets the learned rest offset turned
+    # with the beam's axis there (common.acoustics.beam: under a tilted beam the particle rests
+    # along it); false keeps the offset as learned.
+    rest_follows_beam: bool = True
 
     # Failures (docs/safety.md). A held particle keeps its trap through the loss of a
     # dependency (locator, hologram, gateway: state unchanged, ``degraded`` says what is

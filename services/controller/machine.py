@@ -58,13 +58,15 @@ from __future__ import annotations
 
 import math
 import time
-from collections import OrderedDict
+from collections import OrderedDict, deque
 from dataclasses import dataclass, field, fields, replace
 from typing import Any
 
 import numpy as np
 
 from common import messages as m
+from common.acoustics.beam import beam_axis, turn_offset, weight_share
+from common.acoustics.geometry import ArrayGeometry
 from common.rig import RigConfig
 from services.controller.carry import (
     Carrier,
@@ -95,6 +97,7 @@ IDLE, ARMED, ACQUIRING, PLACING = "idle", "armed", "acquiring", "placing"
 CONFIRMING, HOLDING, LOST, FAILED, FAULT = "confirming", "holding", "lost", "failed", "fault"
 MANUAL = "manual"  # a trap the operator placed by hand (``trap`` command)
 MOVING = "moving"  # carrying a held particle (``move`` command)
+_Z = np.array([0.0, 0.0, 1.0])
 STATES = (IDLE, ARMED, ACQUIRING, PLACING, CONFIRMING, HOLDING, MOVING, LOST, FAILED, FAULT,
           MANUAL)
 TRAPPING = (PLACING, CONFIRMING, HOLDING, MOVING)  # a trap is (being) placed for the particle
@@ -206,12 +209,20 @@ class TrappingMachine:
         self.last_state: m.ParticleState | None = None  # last stereo state while trapping
         self.carrier: Carrier | None = None  # the move in progress (state moving)
         self.carry_seen: m.ParticleState | None = None  # the last state the governor read
+        # (commit ns, trap) of the last applied traps: the one on the array at a frame's capture
+        self.applied_log: deque[tuple[int, PlacedTrap]] = deque(maxlen=16)
         self.move_limit: SpeedLimit | None = None
         self.last_move: dict[str, Any] = {}  # how the last move ended (status)
         # where the particle should rest (m) and the learned rest offset: the trap centre is
         # target − rest_offset (rest_learning; zero otherwise)
         self.target_m: np.ndarray | None = None
         self.rest_offset = np.zeros(3)
+        # the beam's axis at the centre where rest_offset holds (common.acoustics.beam): a beam
+        # trap placed elsewhere gets the offset turned with the beam (rest_follows_beam); the
+        # prior is a height above an on-axis focus, so z
+        self.offset_axis = _Z.copy()
+        self.offset_kappa = 0.0  # κ = W / K (m): how far the weight's tilted share pushes it out
+        self.geom = ArrayGeometry.from_rig(rig)
         self.learn_ready_ns = 0  # the applied trap has settled from then on
         self.learn_buf: list[np.ndarray] = []
         # every stereo state (capture time s, position m) since the applied trap settled: the
@@ -358,6 +369,8 @@ class TrappingMachine:
             rest[2] = min(max(rest[2], lo), hi)
             self.last_note = (f"rest point kept {_mm(above if rest[2] == hi else below)} "
                               f"inside the workspace (the rest window): {_mm(rest)}")
+        if kind in BEAM_KINDS:
+            self._turn_offset(rest)
         centre, clamped = clamp_to_workspace(self.rig, rest - self.rest_offset)
         if clamped:
             self.clamps += 1
@@ -366,6 +379,32 @@ class TrappingMachine:
                               f"{_mm(rest)} instead of {_mm(np.asarray(rest_m, float))}")
         self.target_m = rest
         return self._command(kind, centre, trace, out)
+
+    def _turn_offset(self, rest_m: np.ndarray) -> None:
+        """The rest offset for a beam trap whose particle should rest at ``rest_m``: turned
+        from the beam's axis where it was learned onto the axis at the new centre (≈ rest −
+        offset; the angle changes by ~1e-4 rad per 0.1 mm of offset, so one pass). Under a
+        tilted beam the particle rests along it: carried 10 mm from an off-axis focus to the
+        axis with the offset kept, PDMS 700 µm came to rest 0.3 mm past the target
+        (common.acoustics.beam)."""
+        if not self.cfg.rest_follows_beam:
+            return
+        guess = np.asarray(rest_m, float) - self.rest_offset
+        if not guess[2] > 0:
+            return
+        axis = beam_axis(self.geom, guess)
+        self.rest_offset = turn_offset(self.rest_offset, self.offset_axis, axis,
+                                       self.offset_kappa)
+        self.offset_axis = axis
+
+    def _read_weight_share(self, offset_m: np.ndarray) -> None:
+        """κ from ``offset_m``, where the particle was just seen resting from the applied beam
+        trap's centre (the part of it along the weight's share across a tilted beam,
+        common.acoustics.beam.weight_share); kept as it was where the beam is too close to
+        vertical to tell."""
+        k = weight_share(offset_m, self.offset_axis)
+        if k is not None:
+            self.offset_kappa = min(k, self.cfg.learn_max_offset_m)
 
     def _command(self, kind: str, position_m: np.ndarray, trace: m.Trace | None,
                  out: Output) -> PlacedTrap:
@@ -442,6 +481,7 @@ class TrappingMachine:
         # centre (0 without learning), which learning then corrects
         self.rest_offset = np.array([0.0, 0.0, self.cfg.rest_prior_m(
             self.plan_as, self.rig.array.force_model)]) if self.plan_as else np.zeros(3)
+        self.offset_axis, self.offset_kappa = _Z.copy(), 0.0
         self.learn_buf = []
         self.creep = []
         self.learn_follow = None
@@ -600,7 +640,7 @@ class TrappingMachine:
         self.material = self.plan_as = cmd.material
         self.off_pending = 0
         self._restart_acquisition()
-        self.rest_offset = np.zeros(3)
+        self.rest_offset, self.offset_axis = np.zeros(3), _Z.copy()
         self.current = self._place_rest(cmd.kind, pos, None, out)
         self._go(MANUAL, f"manual {cmd.kind} trap {self.current.trap_id} at {_mm(pos)} by "
                          "operator", now_ns, out)
@@ -668,6 +708,8 @@ class TrappingMachine:
         # the particle trails its trap by the drag lag, which is not a rest error.)
         eps = start - trap.rest_point_m if s == HOLDING else np.zeros(3)
         self.rest_offset = self.rest_offset + eps
+        if s == HOLDING and trap.kind in BEAM_KINDS:
+            self._read_weight_share(self.rest_offset)  # start − the trap's centre
         governor = None
         if governed:  # its ceiling is the carrier's (one step per transfer, the cap)
             governor = Governor(gcfg, max_speed_m_s=math.inf, reference_m=np.zeros(3),
@@ -691,6 +733,19 @@ class TrappingMachine:
                     f"{governor.cfg.axial_lag_m * 1e3:.2f} mm along z)"),
                  now_ns, out)
         return out
+
+    def _trap_at(self, t_ns: int | None) -> PlacedTrap | None:
+        """The trap that was on the array at ``t_ns`` (a frame's capture), if still known: the
+        lag a state shows is against the trap the particle felt then, not one committed while
+        the frame was on its way (with a step per transfer, the state is one step old as often
+        as not, and the lag against the newer trap is a step too long)."""
+        if not t_ns:
+            return None
+        felt = None
+        for commit_ns, trap in self.applied_log:
+            if commit_ns <= t_ns:
+                felt = trap
+        return felt
 
     def _end_move(self, why: str, now_ns: int, kept: bool) -> None:
         c = self.carrier
@@ -726,7 +781,8 @@ class TrappingMachine:
         p = np.asarray(st.position_m, float)
         if st is not self.carry_seen:  # each state once (ticks repeat the last one)
             self.carry_seen = st
-            c.observe(trap.trap_id, trap.rest_point_m, p, now_ns)
+            felt = self._trap_at(st.t_ns) or trap
+            c.observe(felt.trap_id, felt.rest_point_m, p, now_ns)
             self._track(c, trap, p)
         if not self._settled():
             return
@@ -745,6 +801,8 @@ class TrappingMachine:
                 # at rest beside the target: the rest error here is not the start's (a rest
                 # table made on the axis); aim again by what is left
                 self.rest_offset = self.rest_offset + (p - trap.rest_point_m)
+                if trap.kind in BEAM_KINDS:
+                    self._read_weight_share(self.rest_offset)
                 c.end_fixes += 1
                 self.current = self._place_rest(trap.kind, c.target_m, st.trace.stamped(STAGE),
                                                 out)
@@ -902,6 +960,8 @@ class TrappingMachine:
         if not how:
             return
         e = rest - self.target_m
+        if trap.kind in BEAM_KINDS:  # the weight's share, from where it rests under this trap
+            self._read_weight_share(rest - trap.position_m)
         if float(np.linalg.norm(e)) <= cfg.learn_deadband_m:
             return
         new = learn_step(self.rest_offset, e, cfg.learn_gain, cfg.learn_max_step_for(trap.kind),
@@ -1092,11 +1152,17 @@ class TrappingMachine:
         trap = self.commanded.get(ev.trap_id)
         if trap is not None:
             self.applied = trap
+            self.applied_log.append((int(ev.t_commit_ns), trap))
             if self.carrier is not None:
                 self.carrier.applied(ev.trap_id, ev.t_tx_start_ns, ev.t_commit_ns)
             self.learn_ready_ns = now_ns + round(self.cfg.learn_settle_s * 1e9)
             self.learn_buf = []
             self.creep = []
+            if self.state == MOVING and self.carrier is not None and self.last_state is not None:
+                # the next step at once, not on the next tick: a carry's step period is the
+                # transfer plus this turn-around (docs/results.md, "Holograms back to back"),
+                # and the wait for the tick was up to 20 ms of it
+                self._carry(self.last_state, now_ns, out)
         return out
 
     def dependency(self, service: str, alive: bool, now_ns: int) -> Output:
@@ -1167,6 +1233,7 @@ class TrappingMachine:
                 self.attempts = max(1, int(last.get("attempts", 1) or 1))
                 self.target_m = target.copy()
                 self.rest_offset = offset.copy()
+                self.offset_axis = beam_axis(self.geom, pos) if pos[2] > 0 else _Z.copy()
                 self.placing_since_ns = now_ns
                 self.resume_deadline_ns = now_ns + round(self.cfg.resume_timeout_s * 1e9)
                 self.learn_ready_ns = now_ns + round(self.cfg.learn_settle_s * 1e9)
