@@ -97,7 +97,6 @@ IDLE, ARMED, ACQUIRING, PLACING = "idle", "armed", "acquiring", "placing"
 CONFIRMING, HOLDING, LOST, FAILED, FAULT = "confirming", "holding", "lost", "failed", "fault"
 MANUAL = "manual"  # a trap the operator placed by hand (``trap`` command)
 MOVING = "moving"  # carrying a held particle (``move`` command)
-_Z = np.array([0.0, 0.0, 1.0])
 STATES = (IDLE, ARMED, ACQUIRING, PLACING, CONFIRMING, HOLDING, MOVING, LOST, FAILED, FAULT,
           MANUAL)
 TRAPPING = (PLACING, CONFIRMING, HOLDING, MOVING)  # a trap is (being) placed for the particle
@@ -218,9 +217,10 @@ class TrappingMachine:
         self.target_m: np.ndarray | None = None
         self.rest_offset = np.zeros(3)
         # the beam's axis at the centre where rest_offset holds (common.acoustics.beam): a beam
-        # trap placed elsewhere gets the offset turned with the beam (rest_follows_beam); the
-        # prior is a height above an on-axis focus, so z
-        self.offset_axis = _Z.copy()
+        # trap placed elsewhere gets the offset turned with the beam (rest_follows_beam). None:
+        # the offset is not yet tied to a beam (a catch's prior, zero): the first trap takes it
+        # as it is
+        self.offset_axis: np.ndarray | None = None
         self.offset_kappa = 0.0  # κ = W / K (m): how far the weight's tilted share pushes it out
         self.geom = ArrayGeometry.from_rig(rig)
         self.learn_ready_ns = 0  # the applied trap has settled from then on
@@ -386,15 +386,19 @@ class TrappingMachine:
         offset; the angle changes by ~1e-4 rad per 0.1 mm of offset, so one pass). Under a
         tilted beam the particle rests along it: carried 10 mm from an off-axis focus to the
         axis with the offset kept, PDMS 700 µm came to rest 0.3 mm past the target
-        (common.acoustics.beam)."""
+        (common.acoustics.beam). A catch's prior is not turned: it is a height made on the
+        axis for the planned particle, not this one's, and the first learning update measures
+        its error sideways too (turned, 32 off-axis PDMS 500 µm drops rested 0.02-0.03 mm
+        lower at 3 s: the learner's corrections came during the creep, docs/results.md)."""
         if not self.cfg.rest_follows_beam:
             return
         guess = np.asarray(rest_m, float) - self.rest_offset
         if not guess[2] > 0:
             return
         axis = beam_axis(self.geom, guess)
-        self.rest_offset = turn_offset(self.rest_offset, self.offset_axis, axis,
-                                       self.offset_kappa)
+        if self.offset_axis is not None:
+            self.rest_offset = turn_offset(self.rest_offset, self.offset_axis, axis,
+                                           self.offset_kappa)
         self.offset_axis = axis
 
     def _read_weight_share(self, offset_m: np.ndarray) -> None:
@@ -402,7 +406,7 @@ class TrappingMachine:
         trap's centre (the part of it along the weight's share across a tilted beam,
         common.acoustics.beam.weight_share); kept as it was where the beam is too close to
         vertical to tell."""
-        k = weight_share(offset_m, self.offset_axis)
+        k = None if self.offset_axis is None else weight_share(offset_m, self.offset_axis)
         if k is not None:
             self.offset_kappa = min(k, self.cfg.learn_max_offset_m)
 
@@ -481,7 +485,7 @@ class TrappingMachine:
         # centre (0 without learning), which learning then corrects
         self.rest_offset = np.array([0.0, 0.0, self.cfg.rest_prior_m(
             self.plan_as, self.rig.array.force_model)]) if self.plan_as else np.zeros(3)
-        self.offset_axis, self.offset_kappa = _Z.copy(), 0.0
+        self.offset_axis, self.offset_kappa = None, 0.0
         self.learn_buf = []
         self.creep = []
         self.learn_follow = None
@@ -640,7 +644,7 @@ class TrappingMachine:
         self.material = self.plan_as = cmd.material
         self.off_pending = 0
         self._restart_acquisition()
-        self.rest_offset, self.offset_axis = np.zeros(3), _Z.copy()
+        self.rest_offset, self.offset_axis = np.zeros(3), None
         self.current = self._place_rest(cmd.kind, pos, None, out)
         self._go(MANUAL, f"manual {cmd.kind} trap {self.current.trap_id} at {_mm(pos)} by "
                          "operator", now_ns, out)
@@ -1233,7 +1237,7 @@ class TrappingMachine:
                 self.attempts = max(1, int(last.get("attempts", 1) or 1))
                 self.target_m = target.copy()
                 self.rest_offset = offset.copy()
-                self.offset_axis = beam_axis(self.geom, pos) if pos[2] > 0 else _Z.copy()
+                self.offset_axis = beam_axis(self.geom, pos) if pos[2] > 0 else None
                 self.placing_since_ns = now_ns
                 self.resume_deadline_ns = now_ns + round(self.cfg.resume_timeout_s * 1e9)
                 self.learn_ready_ns = now_ns + round(self.cfg.learn_settle_s * 1e9)
