@@ -129,3 +129,16 @@ def test_the_weight_s_share_across_a_tilted_beam_is_read_and_carried():
     assert weight_share(np.array([0.0, 0.0005, 0.002]), off_axis) == 0.0  # pushed in: not W
     np.testing.assert_allclose(np.linalg.norm(across_weight(off_axis)),
                                math.sin(math.acos(off_axis[2])), rtol=1e-12)
+
+
+def test_a_vortex_rests_its_particle_on_the_vertical_a_focus_on_its_beam():
+    """The vortex's helix is about the vertical through its focus, so its dark core is
+    vertical wherever it is steered (in the twin PS 520 µm rested 0.03 mm outwards 10 mm off
+    the axis, where the focus's beam axis would have put it 0.22 mm out)."""
+    from common.acoustics.beam import trap_axis
+
+    p = at(0.0, 0.010, 0.044)
+    np.testing.assert_allclose(trap_axis(GEOM, "vortex", p), [0.0, 0.0, 1.0])
+    np.testing.assert_allclose(trap_axis(GEOM, "focus", p), beam_axis(GEOM, p))
+    with pytest.raises(ValueError, match="kind = 'octahedron'"):
+        trap_axis(GEOM, "octahedron", p)

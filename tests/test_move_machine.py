@@ -337,26 +337,6 @@ def test_the_governor_weighs_the_lag_against_an_ellipsoid_and_rises_only_when_it
     assert g3.update(1e-3, np.array([0, 0, 1e-3]), z, T0 + 10**9) > 1e-3
 
 
-def test_far_below_the_allowed_lag_a_raise_goes_to_where_the_lag_would_be_raise_below():
-    """The drag lag is ∝ v: at a lag ratio r < raise_below the speed goes to v × raise_below / r,
-    by raise_factor at least and raise_factor_max at most (raise_factor_max = raise_factor: a
-    fixed factor, the behaviour before)."""
-    from services.controller.carry import Governor, GovernorConfig
-
-    gc = GovernorConfig(lateral_lag_m=2e-4, axial_lag_m=6e-4, raise_factor=1.25,
-                        raise_below=0.6, raise_every_s=0.3, min_speed_m_s=2e-4,
-                        raise_factor_max=1.6, smoothing=1.0)
-    for lag_m, factor in ((0.2 * 2e-4, 1.6), (0.45 * 2e-4, 0.6 / 0.45), (0.55 * 2e-4, 1.25)):
-        g = Governor(gc, max_speed_m_s=5e-3, reference_m=np.zeros(3))
-        v = g.update(1e-3, np.array([lag_m, 0.0, 0.0]), np.zeros(3), T0 + 10**9)
-        assert v == pytest.approx(1e-3 * factor)
-    fixed = Governor(replace(gc, raise_factor_max=1.25), 5e-3, np.zeros(3))
-    assert fixed.update(1e-3, np.array([4e-5, 0, 0]), np.zeros(3), T0 + 10**9) == (
-        pytest.approx(1.25e-3))
-    assert Governor(gc, 1.2e-3, np.zeros(3)).update(  # never above the ceiling
-        1e-3, np.array([4e-5, 0, 0]), np.zeros(3), T0 + 10**9) == pytest.approx(1.2e-3)
-
-
 def test_the_governor_raises_a_stiffly_held_carry_to_the_step_limit():
     """A design stiffness 500 × too low (design speed ≈ 0.6 mm/s) on a particle that follows
     within τ = 20 ms: the measured lag is small, so the speed rises to the step limit."""

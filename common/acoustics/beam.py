@@ -19,6 +19,13 @@ centre. (Checked against the twin: the rest offset of PDMS 700 µm at that focus
 long, is 0.26 mm sideways; 2.24 mm × sin 4.8° = 0.19 mm, and the rest, 0.07 mm, is the
 weight's share across the tilted beam, κ sin θ below.)
 
+**A vortex's axis is vertical** (``trap_axis``). The vortex adds the helix charge · atan2(y_i −
+P_y, x_i − P_x) about the vertical through its focus P (``common.acoustics.traps``): the phase
+singularity sits on the aperture under P, and the dark core the particle rests in is the line
+from there through P, vertical wherever P is. Measured in the twin: PS 520 µm under the
+level-0.135 vortex rested 2.88 mm straight above it on the axis and 2.53 mm above it 10 mm off
+the axis, only 0.03 mm outwards (the focus's axis there would have put it 0.22 mm out).
+
 **Carrying the offset** (``turn_offset``). At rest the acoustic force balances the particle's
 net weight W ẑ. Along the beam's axis b̂ the push balances W (ẑ·b̂), which sets how far
 along the beam the particle rests (ℓ); across it the trap's lateral stiffness K must supply
@@ -73,6 +80,17 @@ def beam_axis(geom: ArrayGeometry, focus_m: np.ndarray,
     if norm == 0.0:
         raise ValueError("beam_axis: no element radiates towards the focus (all amplitudes 0)")
     return b / norm
+
+
+def trap_axis(geom: ArrayGeometry, kind: str, focus_m: np.ndarray) -> np.ndarray:
+    """The line a beam trap of ``kind`` rests its particle along, as a unit vector: the beam's
+    axis for a ``focus``, the vertical for a ``vortex`` (its core is the helix's singular line,
+    module docstring); refused for other kinds, which are not beam traps."""
+    if kind == "focus":
+        return beam_axis(geom, focus_m)
+    if kind == "vortex":
+        return np.array([0.0, 0.0, 1.0])
+    raise ValueError(f"trap_axis: kind = {kind!r}: only a focus or a vortex is a beam trap")
 
 
 def rotation_between(a: np.ndarray, b: np.ndarray) -> np.ndarray:

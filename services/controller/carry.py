@@ -41,15 +41,16 @@ trap that was on the array when the frame was taken, and sampled at random phase
 trap's steps, so it holds the staircase's share of the lag too; the
 particle's largest distance from the trap is about v τ + one step, hence no step longer than
 the allowed lag along it). r is smoothed over states; above 1 the speed drops at once by 1/r
-(at least × 0.6), below ``raise_below`` it rises at most once per ``raise_every_s`` (a little
-longer than the lag's response, τ + t_dip + t_trans ≈ 0.2 s) to where the lag would be
-``raise_below`` of the allowed (v × raise_below / r, the lag being ∝ v), by ``raise_factor`` at
-least and ``raise_factor_max`` at most, never above the step limit (one step per applied
-hologram, measured while carrying) or the cap. (The sixth session found that proportional
-raise no faster than a fixed × 1.25: the ratio was noisy, the staircase's share and a lateral
-oscillation of ± 0.16 mm at 2.9 mm/s. With the lag against the trap felt at the frame's capture
-and the rest offset turned with the beam, × 1.25-1.6 took 8 PDMS 700 µm carries from 5.23 to
-5.14 s median, docs/results.md.) A lag that stays too large while the
+(at least × 0.6), below ``raise_below`` it rises by ``raise_factor`` at most once per
+``raise_every_s`` (a little longer than the lag's response, τ + t_dip + t_trans ≈ 0.2 s), never
+above the step limit (one step per applied hologram, measured while carrying) or the cap. (A
+raise to where the lag would be ``raise_below`` of the allowed, v × raise_below / r since the
+lag is ∝ v, was tried: the ratio is noisy, the staircase's share and a lateral oscillation of ±
+0.16 mm at 2.9 mm/s, so it reached the ceiling no sooner; tried again in the eleventh
+session, × 1.25-1.6 with the lag against the trap felt at the capture: PDMS 700 µm in the focus
+5.14 s against 5.23 over 8 carries, but PS 520 µm carried sideways in the soft vortex 10.8 s
+against 10.0 and 0.17 mm path RMS against 0.12: a raise before the lag has shown, τ ≈ 0.14-0.19
+s there, overshoots.) A lag that stays too large while the
 speed sits at its floor is not drag (v τ ≈ 0 there) but where the particle rests along the
 path, ahead of or behind the aim: after ``rebase_after`` such states it becomes the lag's zero.
 δ_lat is a fraction of the beam's focal spot: the first null of a square aperture D at depth z
@@ -151,9 +152,6 @@ class GovernorConfig:
     raise_below: float
     raise_every_s: float
     min_speed_m_s: float  # the floor of a cut
-    # a raise far below the allowed lag goes to where the lag would be raise_below of it (the
-    # lag ∝ v), × raise_factor at least and × this at most (= raise_factor: a fixed factor)
-    raise_factor_max: float = 0.0
     rebase_after: int = 10  # states at the floor with the lag still too large → new zero
     smoothing: float = 0.5  # weight of the newest lag ratio
 
@@ -221,11 +219,7 @@ class Governor:
                 and (now_ns - self.raised_ns) * 1e-9 >= self.cfg.raise_every_s):
             self.raised_ns = now_ns
             self.raises += 1
-            factor = self.cfg.raise_factor
-            if self.cfg.raise_factor_max > factor:
-                factor = min(self.cfg.raise_factor_max,
-                             max(factor, self.cfg.raise_below / max(self.ratio, 1e-6)))
-            return min(self.max_speed_m_s, speed_m_s * factor)
+            return min(self.max_speed_m_s, speed_m_s * self.cfg.raise_factor)
         return speed_m_s
 
 

@@ -77,7 +77,6 @@ class ControllerConfig:
         "move_lag_lateral_fraction": (0.01, 2.0),
         "move_lag_axial_m": (1e-6, 0.01),
         "move_raise_factor": (1.0, 4.0),
-        "move_raise_factor_max": (1.0, 4.0),
         "move_raise_below": (0.0, 1.0),
         "move_raise_every_s": (0.0, 10.0),
         "move_min_speed_m_s": (1e-7, 0.1),
@@ -213,9 +212,6 @@ class ControllerConfig:
     move_lag_lateral_fraction: float = 0.35
     move_lag_axial_m: float = 6.0e-4
     move_raise_factor: float = 1.25
-    # far below the allowed lag a raise goes to where the lag would be move_raise_below of it
-    # (lag ∝ v), at most × this (1.25: every raise × move_raise_factor)
-    move_raise_factor_max: float = 1.25
     move_raise_below: float = 0.6
     move_raise_every_s: float = 0.3
     # the governor's floor; a lag that stays above the allowed while the speed sits there is
@@ -413,7 +409,6 @@ class ControllerConfig:
         return GovernorConfig(
             lateral_lag_m=self.move_lag_lateral_fraction * null,
             axial_lag_m=self.move_lag_axial_m, raise_factor=self.move_raise_factor,
-            raise_factor_max=self.move_raise_factor_max,
             raise_below=self.move_raise_below, raise_every_s=self.move_raise_every_s,
             min_speed_m_s=self.move_min_speed_m_s)
 

@@ -65,7 +65,7 @@ from typing import Any
 import numpy as np
 
 from common import messages as m
-from common.acoustics.beam import beam_axis, turn_offset, weight_share
+from common.acoustics.beam import trap_axis, turn_offset, weight_share
 from common.acoustics.geometry import ArrayGeometry
 from common.rig import RigConfig
 from services.controller.carry import (
@@ -370,7 +370,7 @@ class TrappingMachine:
             self.last_note = (f"rest point kept {_mm(above if rest[2] == hi else below)} "
                               f"inside the workspace (the rest window): {_mm(rest)}")
         if kind in BEAM_KINDS:
-            self._turn_offset(rest)
+            self._turn_offset(kind, rest)
         centre, clamped = clamp_to_workspace(self.rig, rest - self.rest_offset)
         if clamped:
             self.clamps += 1
@@ -380,9 +380,10 @@ class TrappingMachine:
         self.target_m = rest
         return self._command(kind, centre, trace, out)
 
-    def _turn_offset(self, rest_m: np.ndarray) -> None:
-        """The rest offset for a beam trap whose particle should rest at ``rest_m``: turned
-        from the beam's axis where it was learned onto the axis at the new centre (≈ rest −
+    def _turn_offset(self, kind: str, rest_m: np.ndarray) -> None:
+        """The rest offset for a beam trap of ``kind`` whose particle should rest at ``rest_m``:
+        turned from the trap's axis where it was learned onto the axis at the new centre (a
+        focus's beam axis, a vortex's vertical core; common.acoustics.beam.trap_axis; ≈ rest −
         offset; the angle changes by ~1e-4 rad per 0.1 mm of offset, so one pass). Under a
         tilted beam the particle rests along it: carried 10 mm from an off-axis focus to the
         axis with the offset kept, PDMS 700 µm came to rest 0.3 mm past the target
@@ -395,7 +396,7 @@ class TrappingMachine:
         guess = np.asarray(rest_m, float) - self.rest_offset
         if not guess[2] > 0:
             return
-        axis = beam_axis(self.geom, guess)
+        axis = trap_axis(self.geom, kind, guess)
         if self.offset_axis is not None:
             self.rest_offset = turn_offset(self.rest_offset, self.offset_axis, axis,
                                            self.offset_kappa)
@@ -1237,7 +1238,8 @@ class TrappingMachine:
                 self.attempts = max(1, int(last.get("attempts", 1) or 1))
                 self.target_m = target.copy()
                 self.rest_offset = offset.copy()
-                self.offset_axis = beam_axis(self.geom, pos) if pos[2] > 0 else None
+                self.offset_axis = (trap_axis(self.geom, kind, pos)
+                                    if kind in BEAM_KINDS and pos[2] > 0 else None)
                 self.placing_since_ns = now_ns
                 self.resume_deadline_ns = now_ns + round(self.cfg.resume_timeout_s * 1e9)
                 self.learn_ready_ns = now_ns + round(self.cfg.learn_settle_s * 1e9)
