@@ -251,6 +251,10 @@ def test_remote_link_keeps_the_senders_stamps_and_batches() -> None:
                 for f in frames[:3]:
                     tx.send(f)
                 t_batched = time.time()
+                # a stamp is the wall clock at its send less the link's lag, which grows while
+                # this thread is kept off the CPU (common/can/bus.py; 16 µs of it once put the
+                # first stamp before t0 on a busy machine)
+                lag_s = tx._lag_ns * 1e-9
                 assert rx.recv_stamped(0.1) is None  # held back while the batch is open
             for f in frames[3:]:
                 tx.send(f)
@@ -259,7 +263,7 @@ def test_remote_link_keeps_the_senders_stamps_and_batches() -> None:
             stamps = [g[1] for g in got if g is not None]
             # the batched frames reached the server ≥ 0.1 s after they were sent: their stamps
             # are still the sender's
-            assert t0 <= stamps[0] <= stamps[1] <= stamps[2] <= t_batched
+            assert t0 - lag_s - 1e-6 <= stamps[0] <= stamps[1] <= stamps[2] <= t_batched
             assert stamps[2] <= stamps[3] <= stamps[4] <= time.time()
         finally:
             tx.close()
