@@ -17,7 +17,7 @@ from services.controller.carry import (
     speed_limit_m_s,
 )
 from services.controller.config import ControllerConfig
-from services.controller.machine import HOLDING, LOST, MOVING, TrappingMachine
+from services.controller.machine import HOLDING, LOST, MOVING, Output, TrappingMachine
 from tests.test_controller_machine import (
     CENTRE,
     FRAME_NS,
@@ -589,3 +589,26 @@ def test_the_rest_offset_turns_with_the_beam_of_a_carried_focus(follows):
         assert mc.offset_kappa == pytest.approx(0.8e-3, rel=1e-6)
     else:
         assert 1.9e-4 < miss < 2.6e-4
+
+
+def test_the_lag_is_against_the_trap_the_particle_followed_when_its_frame_was_taken():
+    """The trap on the array at the frame's capture, not a newer one committed while the frame
+    was on its way; but a particle already nearer a later trap's rest point followed that one
+    (the twin on a loaded machine applies a hologram at an earlier simulated time than its
+    commit's stamp: the carry read two steps of negative lag and was cut to the floor)."""
+    mc, cmd, tid = held_machine("negative")
+    move(mc, cmd.position_m + np.array([0.0, 0.008, 0.0]), now(tid))
+    traps = []
+    for k in range(3):  # three steps of 0.2 mm committed 80 ms apart
+        pos = cmd.position_m + np.array([0.0, 2e-4 * (k + 1), 0.0])
+        trap = mc._command("focus", pos, None, Output())
+        apply(mc, m.TrapCommand(trap_id=trap.trap_id, kind="focus", position_m=pos),
+              now(tid) + (k + 1) * 80_000_000)
+        traps.append(trap)
+    t_between = now(tid) + 120_000_000  # after the first commit, before the second
+    behind = traps[0].rest_point_m - np.array([0.0, 5e-5, 0.0])
+    assert mc._trap_felt(t_between, behind) is traps[0]
+    ahead = traps[2].rest_point_m + np.array([0.0, 1e-5, 0.0])
+    assert mc._trap_felt(t_between, ahead) is traps[2]
+    assert mc._trap_felt(now(tid) + 10**9, behind) is traps[2]  # after all: the last only
+    assert mc._trap_felt(None, behind) is None

@@ -739,18 +739,25 @@ class TrappingMachine:
                  now_ns, out)
         return out
 
-    def _trap_at(self, t_ns: int | None) -> PlacedTrap | None:
-        """The trap that was on the array at ``t_ns`` (a frame's capture), if still known: the
-        lag a state shows is against the trap the particle felt then, not one committed while
-        the frame was on its way (with a step per transfer, the state is one step old as often
-        as not, and the lag against the newer trap is a step too long)."""
+    def _trap_felt(self, t_ns: int | None, particle_m: np.ndarray) -> PlacedTrap | None:
+        """The trap a state's particle was following: the one on the array at ``t_ns`` (the
+        frame's capture) or one applied after it, whichever it is nearest to rest at. The lag
+        is against the trap the particle felt, not one committed while the frame was on its
+        way (with a step per transfer half the states are a step old, and the lag against the
+        newer trap a step too long); and a particle already nearer a later trap's rest point
+        felt that one: on a loaded machine the twin falls behind the wall clock and applies a
+        hologram at an earlier simulated time than its commit's stamp (beside a busy loop a
+        PDMS 700 µm carry read a lag of −0.4 mm, two steps ahead of its trap, and was cut to
+        the floor)."""
         if not t_ns:
             return None
-        felt = None
-        for commit_ns, trap in self.applied_log:
-            if commit_ns <= t_ns:
-                felt = trap
-        return felt
+        felt = [trap for commit_ns, trap in self.applied_log if commit_ns <= t_ns][-1:]
+        later = [trap for commit_ns, trap in self.applied_log if commit_ns > t_ns]
+        candidates = felt + later
+        if not candidates:
+            return None
+        p = np.asarray(particle_m, float)
+        return min(candidates, key=lambda t: float(np.linalg.norm(t.rest_point_m - p)))
 
     def _end_move(self, why: str, now_ns: int, kept: bool) -> None:
         c = self.carrier
@@ -786,7 +793,7 @@ class TrappingMachine:
         p = np.asarray(st.position_m, float)
         if st is not self.carry_seen:  # each state once (ticks repeat the last one)
             self.carry_seen = st
-            felt = self._trap_at(st.t_ns) or trap
+            felt = self._trap_felt(st.t_ns, p) or trap
             c.observe(felt.trap_id, felt.rest_point_m, p, now_ns)
             self._track(c, trap, p)
         if not self._settled():
