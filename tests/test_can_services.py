@@ -283,8 +283,11 @@ def test_the_links_clock_follows_the_bus_stamps_of_what_it_receives() -> None:
         port = int(url.rsplit(":", 1)[1].strip("/"))
         cfg = BusConfig(interface="remote", port=port)
         links = [BusLink(open_bus(cfg, False, 500_000, 0), cfg) for _ in range(3)]
-        host = BusLink(open_bus(BusConfig(interface="remote", port=port, rx_clock=False),
-                                False, 500_000, 0), cfg)
+        # the host's link has rx_clock off in its own config (the link reads it from there:
+        # given the others' config it followed its RX stamps too, and a preemption of this
+        # thread beside two busy loops moved its clock 6.6 ms off the host's)
+        host_cfg = BusConfig(interface="remote", port=port, rx_clock=False)
+        host = BusLink(open_bus(host_cfg, False, 500_000, 0), host_cfg)
         emu, gw, watcher = links
         try:
             frame = Frame(0x081, bytes(8))
