@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import itertools
 import queue
 import sys
 import threading
@@ -251,9 +252,10 @@ def test_remote_link_keeps_the_senders_stamps_and_batches() -> None:
                 for f in frames[:3]:
                     tx.send(f)
                 t_batched = time.time()
-                # a stamp is the wall clock at its send less the link's lag, which grows while
-                # this thread is kept off the CPU (common/can/bus.py; 16 µs of it once put the
-                # first stamp before t0 on a busy machine)
+                # a stamp is the wall clock at its send less the link's lag, which grows by the
+                # time this thread is kept off the CPU (common/can/bus.py), as the host's thread
+                # CPU clock accounts it: beside two busy loops 16 and 34 µs of it put a stamp
+                # before t0 or before the previous frame's
                 lag_s = tx._lag_ns * 1e-9
                 assert rx.recv_stamped(0.1) is None  # held back while the batch is open
             for f in frames[3:]:
@@ -262,9 +264,12 @@ def test_remote_link_keeps_the_senders_stamps_and_batches() -> None:
             assert [g[0] for g in got if g is not None] == frames
             stamps = [g[1] for g in got if g is not None]
             # the batched frames reached the server ≥ 0.1 s after they were sent: their stamps
-            # are still the sender's
-            assert t0 - lag_s - 1e-6 <= stamps[0] <= stamps[1] <= stamps[2] <= t_batched
-            assert stamps[2] <= stamps[3] <= stamps[4] <= time.time()
+            # are still the sender's (before t_batched, not ≥ 0.1 s after it), in order to
+            # within the lag's accounting (1 ms)
+            eps = 1e-3
+            assert all(t0 - lag_s - eps <= st <= t_batched for st in stamps[:3]), (t0, stamps)
+            assert all(b >= a - eps for a, b in itertools.pairwise(stamps)), stamps
+            assert all(st <= time.time() for st in stamps[3:])
         finally:
             tx.close()
             rx.close()
