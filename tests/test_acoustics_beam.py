@@ -11,7 +11,6 @@ import pytest
 from common.acoustics.beam import (
     across_weight,
     beam_axis,
-    carry_offset,
     rotation_between,
     turn_offset,
     weight_share,
@@ -63,12 +62,11 @@ def test_off_the_axis_the_directivity_tilts_the_beam_less_than_the_line_from_the
 
 def test_the_offset_turns_with_the_beam_and_keeps_its_length():
     up = np.array([0.0, 0.0, 2.0e-3])
-    there = at(0.0, -0.0093, 0.046)
-    off = carry_offset(GEOM, up, at(0, 0, 0.044), there)
+    here, there = beam_axis(GEOM, at(0, 0, 0.044)), beam_axis(GEOM, at(0.0, -0.0093, 0.046))
+    off = turn_offset(up, here, there)
     assert np.linalg.norm(off) == pytest.approx(2.0e-3, rel=1e-12)
-    np.testing.assert_allclose(off / 2.0e-3, beam_axis(GEOM, there), atol=1e-12)
-    back = carry_offset(GEOM, off, there, at(0, 0, 0.044))
-    np.testing.assert_allclose(back, up, atol=1e-15)
+    np.testing.assert_allclose(off / 2.0e-3, there, atol=1e-12)
+    np.testing.assert_allclose(turn_offset(off, there, here), up, atol=1e-15)
 
 
 def test_rotation_between_unit_vectors():

@@ -139,10 +139,3 @@ def turn_offset(offset_m: np.ndarray, from_axis: np.ndarray, to_axis: np.ndarray
     residual = d - along * b0 + kappa_m * across_weight(b0)
     return along * b1 - kappa_m * across_weight(b1) + rotation_between(b0, b1) @ residual
 
-
-def carry_offset(geom: ArrayGeometry, offset_m: np.ndarray, from_focus_m: np.ndarray,
-                 to_focus_m: np.ndarray, kappa_m: float = 0.0) -> np.ndarray:
-    """The rest offset (m) at ``to_focus_m`` of a particle that rested ``offset_m`` from the
-    focus at ``from_focus_m`` (``turn_offset`` with the beams' axes there)."""
-    return turn_offset(offset_m, beam_axis(geom, from_focus_m), beam_axis(geom, to_focus_m),
-                       kappa_m)

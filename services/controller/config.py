@@ -295,9 +295,9 @@ class ControllerConfig:
     # 3 s from 0.061 to 0.047 mm (no longer under the target) but left 12 of 16 within 0.1 mm
     # against 13 (docs/results.md, tenth session).
     learn_extrapolate: bool = False
-    # A beam trap (vortex, focus) placed at another point gets the learned rest offset turned
-    # with the beam's axis there (common.acoustics.beam: under a tilted beam the particle rests
-    # along it); false keeps the offset as learned.
+    # A beam trap placed at another point gets the learned rest offset turned with the trap's
+    # axis there (common.acoustics.beam.trap_axis: a steered focus rests its particle along its
+    # tilted beam, a vortex on the vertical through its focus); false keeps it as learned.
     rest_follows_beam: bool = True
 
     # Failures (docs/safety.md). A held particle keeps its trap through the loss of a
