@@ -102,6 +102,7 @@ class Topic:
     HEARTBEAT = "heartbeat"  # controller/heartbeat, Heartbeat
     PHASES = "phases"  # hologram/phases, Hologram
     APPLIED = "applied"  # gateway/applied, Applied
+    SENDING = "sending"  # gateway/sending, Sending (a transfer began)
     ARRAY = "array"  # fpga/array, ArrayState
     ESTIMATE = "estimate"  # timing/estimate, TimingEstimate
     TRUTH = "truth"  # simulator/truth, SimTruth

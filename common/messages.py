@@ -585,6 +585,18 @@ class Applied:
     trace: Trace | None = f(Opt(Nested(Trace)), None)
 
 
+@message("Sending", 1)
+class Sending:
+    """The gateway's report that a hologram's transfer began: BEGIN and the first chunks are on
+    the bus, so the gateway's one-place slot is free again and a hologram sent now goes on the
+    wire right after this one commits, not dropped (latest wins only among waiting ones). A
+    carry commands its next step on it, overlapping the step's turn-around with the wire
+    (docs/results.md, "The next step while the last is on the wire")."""
+
+    trap_id: int = f(Int(0, I64_MAX))
+    t_tx_start_ns: int = f(T_NS)  # wall clock: when BEGIN was handed to the bus
+
+
 @_nested
 class LatencyStat:
     """Running statistics of one latency: median, 90th percentile and sample count (s)."""

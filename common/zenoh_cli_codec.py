@@ -63,6 +63,7 @@ _KEY_SCHEMAS: dict[tuple[str, str], str] = {
     ("controller", Topic.TRAP): "TrapCommand", ("controller", Topic.COMMAND): "ControllerCommand",
     ("controller", Topic.STATE): "ControllerState", ("controller", Topic.HEARTBEAT): "Heartbeat",
     ("hologram", Topic.PHASES): "Hologram", ("gateway", Topic.APPLIED): "Applied",
+    ("gateway", Topic.SENDING): "Sending",
     ("fpga", Topic.ARRAY): "ArrayState", ("timing", Topic.ESTIMATE): "TimingEstimate",
     ("simulator", Topic.TRUTH): "SimTruth",
 }

@@ -39,6 +39,7 @@ def examples() -> list[object]:
                      commit_ns=5, checksum=0xBEEF),
         m.Applied(trap_id=3, ok=True, enabled=True, t_tx_start_ns=10, t_commit_ns=20,
                   board_acks_ns={"0": 15, "1": 16}, frames=313, payload_bytes=2500, trace=tr),
+        m.Sending(trap_id=3, t_tx_start_ns=10),
         m.TimingEstimate(
             t_dip=m.LatencyStat(median_s=0.06, p90_s=0.07, count=10, source="measured"),
             t_trans=m.LatencyStat(median_s=0.09, p90_s=0.09, count=0, source="default"),

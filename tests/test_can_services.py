@@ -42,6 +42,7 @@ class CanRig:
     def __init__(self, rig: RigProcesses, port: str) -> None:
         self.rig, self.port = rig, port
         self.applied = rig.subscribe(rig.keys.topic("gateway", Topic.APPLIED), m.Applied)
+        self.sending = rig.subscribe(rig.keys.topic("gateway", Topic.SENDING), m.Sending)
         self.array = rig.subscribe(rig.keys.topic("fpga", Topic.ARRAY), m.ArrayState)
         self.key = rig.keys.topic("hologram", Topic.PHASES)
         rig.wait_subscribers(self.key)
@@ -80,7 +81,7 @@ class CanRig:
         raise TimeoutError("the emulator never named a trap id")
 
     def drain(self) -> None:
-        for q in (self.applied, self.array):
+        for q in (self.applied, self.array, self.sending):
             while True:
                 try:
                     q.get_nowait()
@@ -126,6 +127,34 @@ def test_hologram_arrives_bit_exact(can_rig: CanRig) -> None:
     assert named >= 1
     status = can_rig.rig.status("gateway")
     assert status.counters["applied"] >= 3 and status.state == "running"
+
+
+def test_a_hologram_sent_on_the_sending_report_follows_the_last_and_is_not_dropped(
+        can_rig: CanRig) -> None:
+    """``Sending`` comes once a hologram's transfer is on the bus: one sent then waits in the
+    free slot and goes on the wire after the first commits (a carry's next step, commanded
+    while the last is on the wire); neither is dropped and the boards end with the second."""
+    rig = can_rig.rig
+    can_rig.drain()
+    dropped = rig.status("gateway").counters.get("dropped_stale.phases", 0)
+    rng = np.random.default_rng(12)
+    first = hologram(301, rng.integers(0, 256, (50, 50)).astype(np.uint16))
+    second = hologram(302, rng.integers(0, 256, (50, 50)).astype(np.uint16))
+    rig.put(can_rig.key, first)
+    on_wire = can_rig.next(can_rig.sending, lambda s: s.trap_id == 301, "Sending 301")
+    rig.put(can_rig.key, second)
+    a1 = can_rig.next(can_rig.applied, lambda a: a.trap_id == 301, "Applied 301")
+    a2 = can_rig.next(can_rig.applied, lambda a: a.trap_id == 302, "Applied 302")
+    s2 = can_rig.next(can_rig.sending, lambda s: s.trap_id == 302, "Sending 302")
+    assert a1.ok and a2.ok, (a1.error, a2.error)
+    assert on_wire.t_tx_start_ns < a1.t_commit_ns  # reported while the first was on the wire
+    assert a2.t_tx_start_ns >= a1.t_commit_ns  # one after the other
+    assert a1.t_commit_ns <= s2.t_tx_start_ns < a2.t_commit_ns
+    can_rig.next(can_rig.array, lambda st: np.array_equal(st.levels, second.levels),
+                 "ArrayState of 302")
+    counters = rig.status("gateway").counters
+    assert counters.get("dropped_stale.phases", 0) == dropped
+    assert counters["sending"] >= 2
 
 
 def test_malformed_holograms_are_refused_and_counted(can_rig: CanRig) -> None:

@@ -87,21 +87,43 @@ def move(mc: TrappingMachine, target, t_ns: int, **kw) -> m.ControllerState | st
 
 def run_move(mc: TrappingMachine, start: np.ndarray, tid: int, tau_s: float = 0.03,
              lag_extra: float = 1.0, t_trans_s: float = 0.09, frames: int = 200,
-             applied_log: list[np.ndarray] | None = None, rest_error_m=(0.0, 0.0, 0.0)
+             applied_log: list[np.ndarray] | None = None, rest_error_m=(0.0, 0.0, 0.0),
+             sending: bool = True, dropped: list[m.TrapCommand] | None = None,
              ) -> tuple[list[np.ndarray], list[m.TrapCommand]]:
     """Simulate: the particle relaxes toward the applied trap with time constant tau_s (× a
     factor ``lag_extra`` on the step it makes); the gateway sends one trap at a time, each
-    taking t_trans_s, and of those sent meanwhile keeps only the newest (as the real one);
-    the machine sees the particle every frame and ticks every 20 ms (``applied_log`` gets the
-    applied trap's position at every tick). The particle rests ``rest_error_m`` from where the
-    trap was commanded (a rest table made for another size; a function of the trap's position:
-    a table made on the axis)."""
+    taking t_trans_s, and of those sent meanwhile keeps only the newest (as the real one; the
+    ones it replaced go to ``dropped``), reporting each transfer's start (``Sending``, unless
+    ``sending`` is False: a gateway without it) and its commit (``Applied``); the machine sees
+    the particle every frame and ticks every 20 ms (``applied_log`` gets the applied trap's
+    position at every tick). The particle rests ``rest_error_m`` from where the trap was
+    commanded (a rest table made for another size; a function of the trap's position: a
+    table made on the axis)."""
     p = np.array(start, float)
     applied = None
     on_wire: tuple[int, m.TrapCommand] | None = None  # (commit ns, trap)
     waiting: m.TrapCommand | None = None  # the newest sent while one is on the wire
     traps: list[m.TrapCommand] = []
     path = [p.copy()]
+
+    def send(cmd: m.TrapCommand, t_ns: int) -> None:
+        nonlocal waiting
+        traps.append(cmd)
+        if on_wire is None:
+            start_wire(cmd, t_ns)
+            return
+        if waiting is not None and dropped is not None:
+            dropped.append(waiting)
+        waiting = cmd  # latest wins
+
+    def start_wire(cmd: m.TrapCommand, t_ns: int) -> None:
+        nonlocal on_wire
+        on_wire = (t_ns + round(t_trans_s * 1e9), cmd)
+        if sending:  # the next step may come with the report that this one is on the wire
+            ev = m.Sending(trap_id=cmd.trap_id, t_tx_start_ns=t_ns)
+            for nxt in mc.sending_event(ev, t_ns).traps:
+                send(nxt, t_ns)
+
     t = now(tid)
     dt = 0.02
     end = t + frames * FRAME_NS
@@ -112,15 +134,12 @@ def run_move(mc: TrappingMachine, start: np.ndarray, tid: int, tau_s: float = 0.
         while on_wire is not None and on_wire[0] <= t:
             done_ns, applied = on_wire
             on_wire = None
-            if waiting is not None:  # the next goes on the wire as the last commits
-                on_wire, waiting = (done_ns + round(t_trans_s * 1e9), waiting), None
             reply = apply(mc, applied, done_ns)  # the next step may come with the report
+            if waiting is not None:  # the next goes on the wire as the last commits
+                nxt, waiting = waiting, None
+                start_wire(nxt, done_ns)
             for cmd in reply.traps:
-                traps.append(cmd)
-                if on_wire is None:
-                    on_wire = (done_ns + round(t_trans_s * 1e9), cmd)
-                else:
-                    waiting = cmd
+                send(cmd, done_ns)
         if applied is not None:
             err = rest_error_m(applied.position_m) if callable(rest_error_m) else rest_error_m
             rest = applied.position_m + np.asarray(err, float)
@@ -138,11 +157,7 @@ def run_move(mc: TrappingMachine, start: np.ndarray, tid: int, tau_s: float = 0.
             outs.append(mc.particle(st, t))
         for out in outs:
             for cmd in out.traps:
-                traps.append(cmd)
-                if on_wire is None:
-                    on_wire = (t + round(t_trans_s * 1e9), cmd)
-                else:
-                    waiting = cmd  # latest wins
+                send(cmd, t)
     return path, traps
 
 
@@ -548,6 +563,78 @@ def test_the_next_step_goes_out_with_the_report_that_the_last_was_applied():
     reply = apply(mc, first[0], t)
     assert len(reply.traps) == 1 and reply.traps[0].trap_id > first[0].trap_id
     assert mc.tick(t + 1_000_000).traps == []  # and the tick does not send it again
+
+
+def _sending(mc: TrappingMachine, cmd: m.TrapCommand, t_ns: int) -> Output:
+    return mc.sending_event(m.Sending(trap_id=cmd.trap_id, t_tx_start_ns=t_ns), t_ns)
+
+
+@pytest.mark.parametrize("pipeline", [True, False])
+def test_the_next_step_goes_out_while_the_last_is_on_the_wire(pipeline):
+    """With ``move_pipeline`` the next step is commanded once the gateway has reported the
+    last one's transfer begun (Sending) and it is due to commit within
+    ``move_pipeline_lead_s`` (a transfer after the report): it waits in the gateway's free
+    slot and goes on the wire as the last commits, so the loop's turn-around (12 ms of 87 in
+    the twin) leaves the step period. Never two waiting (the slot would drop one and the trap
+    would jump two steps): no step before the report for the last one, however many ticks,
+    states or reports of older ones come; and each is at most one step beyond the one on the
+    wire. Off: nothing until the last is applied."""
+    mc, cmd, tid = held_machine("negative")
+    mc.cfg = replace(mc.cfg, move_pipeline=pipeline)
+    lead_ns = round(mc.cfg.move_pipeline_lead_s * 1e9)
+    transfer_ns = round(RIG.timing.t_trans_default_s * 1e9)  # no estimate, no transfer yet
+    start = cmd.position_m
+    st = move(mc, start + np.array([0.0, 0.008, 0.0]), now(tid))
+    assert isinstance(st, m.ControllerState) and st.state == MOVING
+    t = now(tid) + 100_000_000
+    (first,) = mc.tick(t).traps
+    t_on = t + 7_000_000  # the report that it is on the wire
+    due = t_on + transfer_ns  # when it should commit
+    seen = pstate(tid + 1, start, (0, 0, 0))
+
+    def state(at_ns: int) -> m.ParticleState:
+        return m.ParticleState(position_m=start.copy(), velocity_m_s=np.zeros(3),
+                               covariance=seen.covariance, t_ns=at_ns, trace=seen.trace)
+
+    assert _sending(mc, first, t_on).traps == []  # due a whole transfer later
+    assert mc.particle(state(t_on + 10_000_000), t_on + 15_000_000).traps == []
+    early = due - lead_ns - 10_000_000
+    assert mc.tick(early).traps == []
+    if not pipeline:
+        assert mc.tick(due - lead_ns + 1_000_000).traps == []
+        return
+    (second,) = mc.tick(due - lead_ns + 1_000_000).traps
+    assert second.trap_id > first.trap_id
+    # a step of the carrot's speed over one transfer, not of the 7 ms since the last command
+    gap = np.linalg.norm(second.position_m - first.position_m)
+    assert 0.5 * mc.carrier.speed_m_s * transfer_ns * 1e-9 < gap <= mc.cfg.move_max_step_m
+    # nothing more until the second is on the wire: ticks, states, the first's report again
+    assert mc.particle(state(due - 5_000_000), due - 4_000_000).traps == []
+    assert mc.tick(due + 10_000_000).traps == []
+    assert _sending(mc, first, due + 11_000_000).traps == []
+    assert apply(mc, first, due + 12_000_000).traps == []  # the second is not on the wire yet
+    t2 = due + 13_000_000
+    assert _sending(mc, second, t2).traps == []
+    (third,) = mc.tick(t2 + transfer_ns - lead_ns + 1_000_000).traps
+    assert np.linalg.norm(third.position_m - second.position_m) <= mc.cfg.move_max_step_m
+
+
+def test_a_pipelined_carry_drops_no_step_and_the_array_never_jumps_more_than_one():
+    """The whole carry against a gateway that reports Sending and keeps only the newest of
+    the holograms waiting: none is dropped, the array's steps are at most ``move_max_step_m``,
+    and the particle arrives."""
+    mc, cmd, tid = held_machine("negative")
+    mc.cfg = replace(mc.cfg, move_pipeline=True)
+    start = cmd.position_m
+    target = start + np.array([0.0, 0.008, 0.0])
+    move(mc, target, now(tid))
+    dropped: list[m.TrapCommand] = []
+    log: list[np.ndarray] = []
+    _, traps = run_move(mc, start, tid, applied_log=log, dropped=dropped)
+    assert mc.state == HOLDING and "arrived" in mc.reason
+    assert dropped == [] and len(traps) > 20
+    jumps = np.linalg.norm(np.diff(np.array(log), axis=0), axis=1)
+    assert jumps.max() <= mc.cfg.move_max_step_m + 1e-12
 
 
 @pytest.mark.parametrize("follows", [True, False])

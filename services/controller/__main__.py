@@ -3,9 +3,10 @@
 Wires :class:`~services.controller.machine.TrappingMachine` to Zenoh on the shared runtime:
 
 - in: ``locator/state`` (ParticleState), ``locator/prediction`` (Prediction),
-  ``timing/estimate`` (TimingEstimate), ``gateway/applied`` (Applied),
-  ``controller/command`` (ControllerCommand, the operator), and the liveliness tokens of the
-  configured dependencies (locator, hologram, gateway);
+  ``timing/estimate`` (TimingEstimate), ``gateway/applied`` (Applied), ``gateway/sending``
+  (Sending: a carry's next step once the last is on the wire), ``controller/command``
+  (ControllerCommand, the operator), and the liveliness tokens of the configured dependencies
+  (locator, hologram, gateway);
 - out: ``controller/trap`` (TrapCommand, its trace stamped "controller" for the timing
   service's t_trans), ``controller/state`` (ControllerState on every transition, on every
   refused command and every ``state_period_s``), ``controller/heartbeat`` (Heartbeat at
@@ -81,6 +82,8 @@ class ControllerService(Service):
                        lambda msg: self._feed(self.machine.prediction, msg))
         self.subscribe(k.topic("gateway", Topic.APPLIED), m.Applied,
                        lambda msg: self._feed(self.machine.applied_event, msg))
+        self.subscribe(k.topic("gateway", Topic.SENDING), m.Sending,
+                       lambda msg: self._feed(self.machine.sending_event, msg))
         self.subscribe(k.topic("timing", Topic.ESTIMATE), m.TimingEstimate, self._on_timing)
         self.subscribe(k.topic("controller", Topic.COMMAND), m.ControllerCommand,
                        lambda msg: self._feed(self.machine.command, msg))

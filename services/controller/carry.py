@@ -311,6 +311,10 @@ class Carrier:
     end_fixes: int = 0  # re-aims at the target after the carrot reached it
     s_applied_m: float = 0.0  # arc length of the last applied trap of this carry
     applied_id: int = -1  # its id
+    # the last trap of this carry on the array or on the wire: the next one follows it
+    s_base_m: float = 0.0
+    base_id: int = -1
+    wire_end_ns: int = 0  # when the trap on the wire should commit (0: none on the wire)
     transfer_s: float | None = None  # smoothed time a hologram of this carry took to apply
     ceiling_scale: float = 1.0  # what the re-plans left of the governor's ceiling
     aim_z_m: float = field(init=False)  # z of the last point aimed at (the path's start first)
@@ -332,22 +336,44 @@ class Carrier:
 
     def applied(self, trap_id: int, t_tx_start_ns: int, t_commit_ns: int) -> None:
         """A trap of this carry reached the array (its transfer began at ``t_tx_start_ns``,
-        committed at ``t_commit_ns``). The carrot runs at most one step ahead of it, so no
-        applied step is longer than ``max_step_m`` whatever the transfers take (the machine
-        also commands the next step only once the last is applied; this holds for any
-        caller); and the governor's ceiling is one step per transfer, so its speed cannot wind
+        committed at ``t_commit_ns``). The carrot runs at most one step ahead of the last
+        trap on the array or on the wire (:meth:`sending`), so no step the array makes is
+        longer than ``max_step_m`` whatever the transfers take (the machine also commands the
+        next step only once the last is on the wire, so the gateway drops none); and the
+        governor's ceiling is one step per transfer, so its speed cannot wind
         up beyond what the array can follow. The transfer is the wire's part only: with the
-        loop's turn-around between steps the trap moves ~20 % slower than the ceiling
-        (docs/results.md, "Holograms back to back")."""
+        next step commanded once the last is on the wire (:meth:`sending`) the steps follow
+        each other at that period; commanded once applied, the loop's turn-around makes the
+        trap ~15 % slower than the ceiling (docs/results.md, "Holograms back to back")."""
         if trap_id not in self.placed_s_m or trap_id <= self.applied_id:
             return
         self.applied_id, self.s_applied_m = trap_id, self.placed_s_m[trap_id]
+        self._base(trap_id)
+        if trap_id >= self.base_id:
+            self.wire_end_ns = 0  # nothing of this carry on the wire any more
         took = (t_commit_ns - t_tx_start_ns) * 1e-9
         if not 0.0 < took < 10.0:
             return
         self.transfer_s = took if self.transfer_s is None else 0.7 * self.transfer_s + 0.3 * took
         self.step_limit_m_s = self.cfg.max_step_m / self.transfer_s
         self._set_ceiling()
+
+    def sending(self, trap_id: int, now_ns: int, transfer_s: float) -> None:
+        """A trap of this carry is on the wire (the gateway's ``Sending``, heard at ``now_ns``):
+        the array goes from it to whatever is sent next, so the next step may be one step
+        beyond it, and it takes effect when this one commits, a transfer from now (the
+        measured one of this carry, else ``transfer_s``): :meth:`next_point` advances the
+        carrot to that time, not to now (commanded ~7 ms after the last, it would be a sliver
+        of a step)."""
+        if trap_id not in self.placed_s_m or trap_id <= self.base_id:
+            return
+        self._base(trap_id)
+        took = self.transfer_s if self.transfer_s is not None else transfer_s
+        self.wire_end_ns = now_ns + round(took * 1e9)
+
+    def _base(self, trap_id: int) -> None:
+        if trap_id in self.placed_s_m and trap_id > self.base_id:
+            self.base_id, self.s_base_m = trap_id, self.placed_s_m[trap_id]
 
     def observe(self, trap_id: int, rest_point_m: np.ndarray, particle_m: np.ndarray,
                 now_ns: int) -> None:
@@ -376,6 +402,7 @@ class Carrier:
         self._set_ceiling()
         self.placed_s_m.clear()  # arc lengths of the old path
         self.s_applied_m, self.applied_id = 0.0, -1  # the new path starts at the particle
+        self.s_base_m, self.base_id, self.wire_end_ns = 0.0, -1, 0
         self.s_cmd_m, self.t_cmd_ns = 0.0, now_ns
         self.replans += 1
 
@@ -391,17 +418,20 @@ class Carrier:
                 return "give-up", None
             self.replan(particle_m, now_ns)
             return "replan", None
-        dt = max(0.0, (now_ns - self.t_cmd_ns) * 1e-9)
+        # a step sent while the last is on the wire takes effect when that one commits
+        t_ns = max(now_ns, self.wire_end_ns)
+        latency_s += (t_ns - now_ns) * 1e-9
+        dt = max(0.0, (t_ns - self.t_cmd_ns) * 1e-9)
         # the particle trails the carrot by up to one step plus the drag lag, and its state is
         # latency_s old; one step more than that is as far as the carrot may run ahead
         lead = 2 * self.cfg.max_step_m + self.cfg.allowed_lag_m + self.speed_m_s * latency_s
         s_new = min(self.s_cmd_m + self.speed_m_s * dt, s_p + lead,
-                    self.s_cmd_m + self.cfg.max_step_m, self.s_applied_m + self.cfg.max_step_m,
+                    self.s_cmd_m + self.cfg.max_step_m, self.s_base_m + self.cfg.max_step_m,
                     self.path.length_m)
         if s_new <= self.s_cmd_m:
             return "wait", None
         reach_end = s_new >= self.path.length_m - 1e-9
         if s_new - self.s_cmd_m < self.cfg.min_step_m and not reach_end:
             return "wait", None
-        self.s_cmd_m, self.t_cmd_ns = s_new, now_ns
+        self.s_cmd_m, self.t_cmd_ns = s_new, t_ns
         return "place", self.path.at(s_new)

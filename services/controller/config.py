@@ -90,6 +90,7 @@ class ControllerConfig:
         "move_arrive_m": (1e-6, 0.005),
         "move_timeout_s": (0.1, 600.0),
         "move_stale_s": (0.01, 10.0),
+        "move_pipeline_lead_s": (0.0, 1.0),
         "learn_gain": (0.0, 1.0),
         "learn_settle_s": (0.0, 10.0),
         "learn_samples": (1, 1000),
@@ -233,6 +234,17 @@ class ControllerConfig:
     # as a static trap does, and the simulated rig's frames can pause for 2 s under load.
     move_stale_s: float = 0.5
     move_lost_after_s: float = 5.0
+    # True: the next step of a carry is commanded once the gateway reports the last one on the
+    # wire (Sending), not once it is applied; it waits in the gateway's free slot and follows
+    # it without the loop's 12-ms turn-around, never two waiting (the slot drops none). Off:
+    # the step then rests on states a transfer older, and the cross-track correction and the
+    # governor act a transfer later: 5 PDMS 700 µm carries 5.55 s median, 0.076 mm path RMS
+    # and one re-plan, against 5.53 s, 0.039 mm off (docs/results.md, "The next step while the
+    # last is on the wire").
+    move_pipeline: bool = False
+    # ... and not before the last is due to commit within this (s): the step rests on the
+    # newest state that leaves the hologram and its hops time to reach the gateway
+    move_pipeline_lead_s: float = 0.03
     # Learning where the particle rests (unknown particles: only the contrast is known; use
     # with rest_compensation = false). While holding, once the applied trap has settled for
     # learn_settle_s and the particle is at rest, the mean e of learn_samples states against

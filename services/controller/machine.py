@@ -210,6 +210,7 @@ class TrappingMachine:
         self.carry_seen: m.ParticleState | None = None  # the last state the governor read
         # (commit ns, trap) of the last applied traps: the one on the array at a frame's capture
         self.applied_log: deque[tuple[int, PlacedTrap]] = deque(maxlen=16)
+        self.wire_id = 0  # the last trap the gateway reported on the wire (Sending)
         self.move_limit: SpeedLimit | None = None
         self.last_move: dict[str, Any] = {}  # how the last move ended (status)
         # where the particle should rest (m) and the learned rest offset: the trap centre is
@@ -528,6 +529,20 @@ class TrappingMachine:
             return None
         return t
 
+    def _may_step(self, now_ns: int) -> bool:
+        """A carry may command its next step: the last trap commanded is applied, or (with
+        ``move_pipeline``) on the wire and due to commit within ``move_pipeline_lead_s``, so
+        the next hologram waits in the gateway's free slot and follows it at once; the trap's
+        jump is still one step (Carrier.sending). Never two waiting there: the gateway's
+        latest-wins slot drops none."""
+        if self._settled():
+            return True
+        if not (self.cfg.move_pipeline and self.current is not None
+                and self.wire_id == self.current.trap_id):
+            return False
+        due_ns = self.carrier.wire_end_ns if self.carrier is not None else 0
+        return now_ns >= due_ns - round(self.cfg.move_pipeline_lead_s * 1e9)
+
     def _settled(self) -> bool:
         """The last trap commanded in this placement is the one applied (or none yet)."""
         return self.current is None or (
@@ -796,10 +811,12 @@ class TrappingMachine:
             felt = self._trap_felt(st.t_ns, p) or trap
             c.observe(felt.trap_id, felt.rest_point_m, p, now_ns)
             self._track(c, trap, p)
-        if not self._settled():
+        if not self._may_step(now_ns):
             return
         speed = float(np.linalg.norm(st.velocity_m_s))
         if c.at_end():
+            if not self._settled():
+                return
             goal = c.target_m if self.target_m is None else self.target_m  # after any clamp
             dist = float(np.linalg.norm(p - goal))
             at_rest = speed < self.cfg.rest_speed_m_s
@@ -1174,6 +1191,21 @@ class TrappingMachine:
                 # the next step at once, not on the next tick: a carry's step period is the
                 # transfer plus this turn-around (docs/results.md, "Holograms back to back"),
                 # and the wait for the tick was up to 20 ms of it
+                self._carry(self.last_state, now_ns, out)
+        return out
+
+    def sending_event(self, ev: m.Sending, now_ns: int) -> Output:
+        """The gateway's report that a hologram's transfer began: a carry's next step may be
+        commanded now (it goes on the wire right after this one commits)."""
+        out = Output()
+        if ev.trap_id not in self.commanded:
+            return out
+        self.wire_id = max(self.wire_id, ev.trap_id)
+        c = self.carrier
+        if c is not None:
+            c.sending(ev.trap_id, now_ns, Latency.of(self.estimate, self.rig).t_trans_median_s)
+            if (self.state == MOVING and self.cfg.move_pipeline and self.last_state is not None
+                    and self.current is not None and ev.trap_id == self.current.trap_id):
                 self._carry(self.last_state, now_ns, out)
         return out
 

@@ -5,7 +5,10 @@ configured python-can bus with :class:`common.can.transfer.Sender` (BEGIN, chunk
 per-board ACK with CRC-32, COMMIT, per-board confirmation; docs/can-protocol.md) and publishes
 ``Applied`` on ``acoustrap/<rig>/gateway/applied`` with the stamps of the start of
 transmission, every board's ACKs and the commit (trace stages ``gateway``, ``can_tx`` and
-``commit``; the timing service takes t_trans from ``commit``).
+``commit``; the timing service takes t_trans from ``commit``), and ``Sending`` on
+``acoustrap/<rig>/gateway/sending`` as soon as a hologram's BEGIN and first chunks are on the
+bus: the slot below is then free, so a hologram sent after that report is the next on the wire
+(a carry commands its next step on it and overlaps its turn-around with this transfer).
 
 Latest wins: a hologram that arrives while another is being sent waits in a one-place slot; a
 newer one replaces it (counted ``dropped_stale``). The one being sent is finished and committed
@@ -214,6 +217,7 @@ class Gateway(Service):
         self._bus_failed = False  # the last transfer met a bus error: reopen the link
         self._retired: Sender | None = None  # the sender of a failed link, until reopened
         self.applied_pub = self.publisher("gateway", Topic.APPLIED)
+        self.sending_pub = self.publisher("gateway", Topic.SENDING)
         self.work = _Work(on_drop=lambda: self.count("dropped_stale.phases"))
         self._arrivals = 0
         self._arrival_lock = threading.Lock()
@@ -293,7 +297,19 @@ class Gateway(Service):
             self.error(f"sending failed: {type(exc).__name__}: {exc}", counter="worker_errors")
             return True
         self.work.hand_over((started, holo, rx_ns))
+        if not isinstance(started, TransferResult):
+            self._announce(holo)
         return True
+
+    def _announce(self, holo: m.Hologram) -> None:
+        """``Sending``: ``holo``'s transfer is on the bus (its first burst handed over), so the
+        slot is free for the next hologram (not with ``sender.abort_superseded``: the next one
+        would stop this one, so nothing is announced). Published after the burst: the wire is
+        busy with it meanwhile (``first_burst_s``), a put's ~0.1 ms does not delay it."""
+        if self.cfg.sender.abort_superseded:  # a hologram sent now would cut this one short
+            return
+        self.count("sending")
+        self.sending_pub.put(m.Sending(trap_id=holo.trap_id, t_tx_start_ns=time.time_ns()))
 
     def on_heartbeat(self, beat: m.Heartbeat) -> None:
         self._activity()
@@ -526,7 +542,15 @@ class Gateway(Service):
         superseded = self._superseded_check()
         if holo.enabled:  # it may have waited for the last transfer: it starts after that one
             since = mono_ns_of_wall_ns(rx_ns)  # arrival, monotonic
-            res = self.sender.apply(np.asarray(holo.levels), holo.bits, True, superseded, since)
+            transfer = self.sender.transfer(np.asarray(holo.levels), holo.bits, True, superseded,
+                                            since)
+            try:
+                next(transfer)  # BEGIN and the first burst
+            except StopIteration as done:  # over at once: a bus error
+                res = done.value
+            else:
+                self._announce(holo)
+                res = finish(transfer)
         else:
             res = self.sender.set_output(False)
         self.report(res, holo, rx_ns)
