@@ -272,7 +272,7 @@ def test_a_particle_resting_mm_above_the_vortex_is_held_and_brought_to_the_targe
     cmd, tid = hold_in(mc, b)
     assert cmd.kind == "vortex" and "rest_material" not in cmd.params
     target = mc.target_m.copy()
-    prior = rest_height_prior_m("positive", "partial-wave", float(target[2]))
+    prior = rest_height_prior_m("positive", "partial-wave")
     np.testing.assert_allclose(target, cmd.position_m + np.array([0.0, 0.0, prior]))
     offsets = np.array(run_lagging(mc, b, tid, 15 * 3, tau_s=0.2))[:, 2]  # 3 s of holding
     assert mc.state == HOLDING
@@ -342,7 +342,7 @@ def test_a_catch_near_the_top_rests_the_particle_where_both_cameras_see_it():
     arm(mc)
     (cmd,) = acquire(mc, pos=np.array([0.025, 0.025, top - 2e-4]), vel=(0, 0, 0))
     assert mc.target_m[2] == pytest.approx(top - mc.cfg.learn_window_above_m)
-    prior = rest_height_prior_m("positive", "partial-wave", float(mc.target_m[2]))
+    prior = rest_height_prior_m("positive", "partial-wave")
     assert cmd.position_m[2] == pytest.approx(mc.target_m[2] - prior)
 
 
@@ -616,50 +616,3 @@ def test_a_particle_resting_outside_the_workspace_is_not_held_however_far_the_zo
     bottom = RIG.workspace.min_m[2]
     assert "lost" in zone_moved_down_after_holding(bottom + 1e-3)  # it rests 8 mm below
     assert "lost" not in zone_moved_down_after_holding(bottom + 13e-3)  # inside: still held
-
-
-@pytest.mark.parametrize(("contrast", "centre_z_m", "middle_m", "tol_m"), [
-    # the middles of the Table-I particles' heights above the centre (docs/acoustics.md §9.9):
-    # vortex level 0.135, PS 400 / 520 µm; focus 53 kPa, PDMS 500 / 700 µm
-    ("positive", 0.030, (1.92e-3 + 1.75e-3) / 2, 0.15e-3),
-    ("positive", 0.040, (2.70e-3 + 2.48e-3) / 2, 0.15e-3),
-    ("positive", 0.046, (3.23e-3 + 2.95e-3) / 2, 0.15e-3),
-    ("negative", 0.030, (1.75e-3 + 1.01e-3) / 2, 0.25e-3),
-    ("negative", 0.040, (2.28e-3 + 1.58e-3) / 2, 0.15e-3),
-    ("negative", 0.045, (2.69e-3 + 1.98e-3) / 2, 0.15e-3),
-])
-def test_the_rest_height_prior_grows_with_the_depth_as_the_tables_middles(
-        contrast, centre_z_m, middle_m, tol_m):
-    """A catch's prior is the height h above the centre c at which the planned trap rests the
-    Table-I particles of its contrast, on the average: h = h₀ + s (c − z₀) (plan's slope),
-    asked for by the rest point r = c + h, so h = (h₀ + s (r − z₀)) / (1 + s). At the
-    workspace's top the constant h₀ was 0.5-0.7 mm below both contrasts' heights."""
-    from common.acoustics.plan import REST_HEIGHT_PRIOR_DEPTH_M, rest_height_slope
-
-    h0 = rest_height_prior_m(contrast, "partial-wave")
-    s = rest_height_slope(contrast, "partial-wave")
-    expected_h = h0 + s * (centre_z_m - REST_HEIGHT_PRIOR_DEPTH_M)
-    rest_z = centre_z_m + expected_h
-    h = rest_height_prior_m(contrast, "partial-wave", rest_z)
-    assert h == pytest.approx(expected_h, abs=1e-9)  # the centre is where it was asked for
-    assert abs(h - middle_m) <= tol_m
-    assert rest_height_prior_m(contrast, "gorkov", rest_z) == 0.0
-
-
-def test_the_rest_height_prior_stays_within_the_depths_it_was_made_for():
-    """Below a centre depth of 30 mm (and above 50) the tables do not say how the height
-    changes: the prior holds the nearest end's value, h₀ + s (30 mm − z₀), instead of running
-    on linearly toward zero."""
-    from common.acoustics.plan import (
-        REST_HEIGHT_PRIOR_DEPTH_M,
-        REST_HEIGHT_PRIOR_DEPTHS_M,
-        rest_height_slope,
-    )
-
-    lo, hi = REST_HEIGHT_PRIOR_DEPTHS_M
-    for contrast in ("positive", "negative"):
-        h0 = rest_height_prior_m(contrast, "partial-wave")
-        s = rest_height_slope(contrast, "partial-wave")
-        for rest_z, end in ((0.015, lo), (0.020, lo), (0.060, hi), (0.070, hi)):
-            assert rest_height_prior_m(contrast, "partial-wave", rest_z) == pytest.approx(
-                h0 + s * (end - REST_HEIGHT_PRIOR_DEPTH_M), abs=1e-12)

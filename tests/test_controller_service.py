@@ -115,9 +115,9 @@ def test_controller_arms_acquires_places_and_survives_a_dead_dependency() -> Non
         # the particle should rest on the predicted point; the shipped config learns where it
         # rests, starting from the planned trap's rest-height prior above the trap's centre
         shipped = load_config(ControllerConfig, "deploy/config/controller.toml")
-        rest = pos + 2 * vel / 15 + vel * 0.15  # where it should rest: the predicted point
-        prior = np.array([0.0, 0.0, shipped.rest_prior_m("positive", model, float(rest[2]))])
-        np.testing.assert_allclose(cmd.position_m, rest - prior, atol=1e-12)
+        prior = np.array([0.0, 0.0, shipped.rest_prior_m("positive", model)])
+        np.testing.assert_allclose(cmd.position_m, pos + 2 * vel / 15 + vel * 0.15 - prior,
+                                   atol=1e-12)
         assert cmd.trace.trigger_id == 13
         assert [s.stage for s in cmd.trace.stamps] == ["capture", "locator", "controller"]
 

@@ -68,14 +68,6 @@ REST_HEIGHT_PRIOR_OF_MODEL: dict[str, dict[str, float]] = {
     "gorkov": {"positive": 0.0, "negative": 0.0},
     "partial-wave": {"positive": 2.5e-3, "negative": 1.85e-3},
 }
-# The centre depth (m) those heights belong to, the middle of 30-46 mm; at another depth the
-# prior grows with REST_HEIGHT_SLOPE_OF_MODEL below, over the depths the tables span (the
-# centre clipped to 30-50 mm). Checked against the tables' middles (docs/acoustics.md §9.9):
-# vortex at 30 / 40 / 46 mm 1.92 / 2.65 / 3.08 mm (the middles 1.84 / 2.59 / 3.09), focus at
-# 30 / 45 mm 1.21 / 2.41 mm (1.38 / 2.34). Without it a catch near the workspace's top (the
-# rest point at z = 48 mm, the centre at ≈ 46) started 0.5-0.7 mm low for either contrast.
-REST_HEIGHT_PRIOR_DEPTH_M = 0.038
-REST_HEIGHT_PRIOR_DEPTHS_M = (0.030, 0.050)
 
 
 # contrast → how fast that rest height grows with the trap centre's height z (m per m):
@@ -100,25 +92,11 @@ def rest_height_slope(contrast: str, force_model: str) -> float:
     return REST_HEIGHT_SLOPE_OF_MODEL[force_model][contrast]
 
 
-def rest_height_prior_m(contrast: str, force_model: str, rest_z_m: float | None = None
-                        ) -> float:
+def rest_height_prior_m(contrast: str, force_model: str) -> float:
     """Where a particle of ``contrast`` is expected to rest above the planned trap's centre
-    before it is measured (m; :data:`REST_HEIGHT_PRIOR_OF_MODEL`), for a rest point at height
-    ``rest_z_m`` (m; None: at the prior's own depth). The height h above the centre c grows
-    with c: h = h₀ + s (c − z₀), c = rest − h, so h = (h₀ + s (rest − z₀)) / (1 + s), with c
-    kept to :data:`REST_HEIGHT_PRIOR_DEPTHS_M`."""
+    before it is measured (m; :data:`REST_HEIGHT_PRIOR_OF_MODEL`)."""
     planned_trap(contrast, force_model)  # the same checks, the same errors
-    h0 = REST_HEIGHT_PRIOR_OF_MODEL[force_model][contrast]
-    s = REST_HEIGHT_SLOPE_OF_MODEL[force_model][contrast]
-    if rest_z_m is None or s == 0.0:
-        return h0
-    z0 = REST_HEIGHT_PRIOR_DEPTH_M
-    h = (h0 + s * (rest_z_m - z0)) / (1 + s)
-    lo, hi = REST_HEIGHT_PRIOR_DEPTHS_M
-    centre = rest_z_m - h
-    if not lo <= centre <= hi:
-        h = h0 + s * (min(max(centre, lo), hi) - z0)
-    return h
+    return REST_HEIGHT_PRIOR_OF_MODEL[force_model][contrast]
 
 
 def planned_trap(contrast: str, force_model: str) -> tuple[str, dict[str, float]]:

@@ -371,14 +371,11 @@ class ControllerConfig:
         the zone (the hysteresis beyond the zone radius)."""
         return self.leave_factor * self.zone_radius_m(kind)
 
-    def rest_prior_m(self, material: str, force_model: str, rest_z_m: float | None = None
-                     ) -> float:
+    def rest_prior_m(self, material: str, force_model: str) -> float:
         """The height above the trap centre (m) a catch's rest learning starts from: the
-        planned trap's prior for the operator's contrast at a rest point ``rest_z_m`` high (m;
-        None: the prior's own depth), 0 without ``rest_learning`` (or with rest compensation:
-        the hologram's tables place the particle then)."""
-        return rest_height_prior_m(material, force_model, rest_z_m) if self._aims_itself() else (
-            0.0)
+        planned trap's prior for the operator's contrast, 0 without ``rest_learning`` (or
+        with rest compensation: the hologram's tables place the particle then)."""
+        return rest_height_prior_m(material, force_model) if self._aims_itself() else 0.0
 
     def rest_slope(self, material: str, force_model: str) -> float:
         """How much the rest height above the planned trap's centre grows per metre of the

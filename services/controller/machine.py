@@ -217,7 +217,6 @@ class TrappingMachine:
         # target − rest_offset (rest_learning; zero otherwise)
         self.target_m: np.ndarray | None = None
         self.rest_offset = np.zeros(3)
-        self.prior_offset: np.ndarray | None = None  # the offset while it is a catch's prior
         # the beam's axis at the centre where rest_offset holds (common.acoustics.beam): a beam
         # trap placed elsewhere gets the offset turned with the beam (rest_follows_beam). None:
         # the offset is not yet tied to a beam (a catch's prior, zero): the first trap takes it
@@ -371,9 +370,6 @@ class TrappingMachine:
             rest[2] = min(max(rest[2], lo), hi)
             self.last_note = (f"rest point kept {_mm(above if rest[2] == hi else below)} "
                               f"inside the workspace (the rest window): {_mm(rest)}")
-        if self.prior_offset is not None and np.array_equal(self.rest_offset, self.prior_offset):
-            # nothing learned yet: the prior for the depth the particle should rest at
-            self.rest_offset = self.prior_offset = self._prior_offset(float(rest[2]))
         if kind in BEAM_KINDS:
             self._turn_offset(kind, rest)
         centre, clamped = clamp_to_workspace(self.rig, rest - self.rest_offset)
@@ -384,14 +380,6 @@ class TrappingMachine:
                               f"{_mm(rest)} instead of {_mm(np.asarray(rest_m, float))}")
         self.target_m = rest
         return self._command(kind, centre, trace, out)
-
-    def _prior_offset(self, rest_z_m: float | None) -> np.ndarray:
-        """A catch's rest offset before anything is learned: the planned trap's rest-height
-        prior for a rest point ``rest_z_m`` high (m; common.acoustics.plan), straight up."""
-        if not self.plan_as:
-            return np.zeros(3)
-        return np.array([0.0, 0.0, self.cfg.rest_prior_m(self.plan_as, self.rig.array.force_model,
-                                                         rest_z_m)])
 
     def _turn_offset(self, kind: str, rest_m: np.ndarray) -> None:
         """The rest offset for a beam trap of ``kind`` whose particle should rest at ``rest_m``:
@@ -497,8 +485,8 @@ class TrappingMachine:
         self.zone_since_ns = None
         # a new catch: the particle is expected at the planned trap's rest height above the
         # centre (0 without learning), which learning then corrects
-        self.rest_offset = self._prior_offset(None)
-        self.prior_offset = self.rest_offset.copy()  # replaced by the depth's when placed
+        self.rest_offset = np.array([0.0, 0.0, self.cfg.rest_prior_m(
+            self.plan_as, self.rig.array.force_model)]) if self.plan_as else np.zeros(3)
         self.offset_axis, self.offset_kappa = None, 0.0
         self.learn_buf = []
         self.creep = []
@@ -672,7 +660,7 @@ class TrappingMachine:
         self.material = self.plan_as = cmd.material
         self.off_pending = 0
         self._restart_acquisition()
-        self.rest_offset, self.offset_axis, self.prior_offset = np.zeros(3), None, None
+        self.rest_offset, self.offset_axis = np.zeros(3), None
         self.current = self._place_rest(cmd.kind, pos, None, out)
         self._go(MANUAL, f"manual {cmd.kind} trap {self.current.trap_id} at {_mm(pos)} by "
                          "operator", now_ns, out)
@@ -1288,7 +1276,7 @@ class TrappingMachine:
             if was in TRAPPING:  # held, or placed for a particle that may be in it by now
                 self.attempts = max(1, int(last.get("attempts", 1) or 1))
                 self.target_m = target.copy()
-                self.rest_offset, self.prior_offset = offset.copy(), None
+                self.rest_offset = offset.copy()
                 self.offset_axis = (trap_axis(self.geom, kind, pos)
                                     if kind in BEAM_KINDS and pos[2] > 0 else None)
                 self.placing_since_ns = now_ns
