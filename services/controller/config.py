@@ -235,15 +235,15 @@ class ControllerConfig:
     move_stale_s: float = 0.5
     move_lost_after_s: float = 5.0
     # True: the next step of a carry is commanded once the gateway reports the last one on the
-    # wire (Sending), not once it is applied; it waits in the gateway's free slot and follows
-    # it without the loop's 12-ms turn-around, never two waiting (the slot drops none). Off:
-    # the step then rests on states a transfer older, and the cross-track correction and the
-    # governor act a transfer later: 5 PDMS 700 µm carries 5.55 s median, 0.076 mm path RMS
-    # and one re-plan, against 5.53 s, 0.039 mm off (docs/results.md, "The next step while the
-    # last is on the wire").
+    # wire (Sending) and it is due to commit within move_pipeline_lead_s (the newest state
+    # that leaves the hologram and its hops time to reach the gateway), not once it is
+    # applied; it waits in the gateway's free slot and follows without the loop's 12-ms
+    # turn-around, never two waiting (the slot drops none). Off in the shipped config: the
+    # steps come 80 ms apart instead of 90, but the governor then holds PDMS 700 µm at the
+    # speed its lag allows, and a step decided before the last is applied acts on older
+    # states: 5 sideways carries 5.39 s median, 0.050 mm path RMS, against 5.53 s, 0.039 mm
+    # (docs/results.md, "The next step while the last is on the wire").
     move_pipeline: bool = False
-    # ... and not before the last is due to commit within this (s): the step rests on the
-    # newest state that leaves the hologram and its hops time to reach the gateway
     move_pipeline_lead_s: float = 0.03
     # Learning where the particle rests (unknown particles: only the contrast is known; use
     # with rest_compensation = false). While holding, once the applied trap has settled for

@@ -1195,8 +1195,10 @@ class TrappingMachine:
         return out
 
     def sending_event(self, ev: m.Sending, now_ns: int) -> Output:
-        """The gateway's report that a hologram's transfer began: a carry's next step may be
-        commanded now (it goes on the wire right after this one commits)."""
+        """The gateway's report that a hologram's transfer began: with ``move_pipeline`` a
+        carry's next step may be commanded once this one is due to commit within
+        ``move_pipeline_lead_s`` (:meth:`_may_step`; at once if the lead is longer than the
+        transfer); it goes on the wire as this one commits."""
         out = Output()
         if ev.trap_id not in self.commanded:
             return out
