@@ -22,6 +22,7 @@ from common.rig import load_rig
 from services.controller.config import ControllerConfig
 from tests.harness import REPO, RigProcesses
 from tools.trials import System, material_of, run_trial
+from tools.trialtrace import hold_view, load_trace
 
 pytestmark = pytest.mark.integration
 
@@ -72,6 +73,11 @@ def check_trace(path: Path, r) -> None:
     assert "holding" in [s for _, s, _ in doc["transitions"]]
     last = truth[truth[:, 0] >= truth[-1, 0] - 1.0, 2:5].mean(axis=0)
     np.testing.assert_allclose(last, r.particle_position_m, atol=1e-4)
+    # and it reads back (python -m tools.trialtrace): the hold from "holding" on, its first
+    # row the particle at holding, its error against the record's target
+    hv = hold_view(load_trace(path), None if r.target_position_m is None
+                   else np.asarray(r.target_position_m))
+    assert hv is not None and hv["truth"] and hv["truth"][0][0] == 0.0
 
 
 def test_ps_and_pdms_drops_are_trapped_and_held(tmp_path: Path) -> None:
