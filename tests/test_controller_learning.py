@@ -387,6 +387,42 @@ def test_a_rest_point_that_moves_more_than_the_centre_is_still_learned_in_time()
     assert err <= 5e-5, f"{err * 1e6:.0f} µm from the target {(tid - held_tid) / 15:.0f} s after"
 
 
+@pytest.mark.parametrize("stopped", [True, False])
+def test_a_particle_that_stops_short_of_a_correction_is_corrected_again_in_time(stopped):
+    """The rest point moves only 0.7 × the centre's step (over an imperfect array PDMS 700 µm
+    moved 0.29 mm for a 0.41-mm step and rested 0.24 mm under its target for the rest of the
+    hold): the follow check waits for 90 % of the step or its 5-s timeout. With
+    ``learn_follow_stopped`` a particle whose creep has decayed (the relaxation fit's end point
+    within the dead band of where it rests) has followed as far as it will, and the next
+    correction comes (τ = 0.2 s: four in the 3 s after holding, 0.11 mm from the target);
+    without it one, and 0.5 mm from the target, waiting."""
+    from tests.test_controller_machine import FRAME_NS
+    gain_on_centre, tau_s = 0.7, 0.2
+    prior = rest_height_prior_m("negative", "partial-wave")
+    b0 = np.array([0.0, 0.0, prior - 1.0e-3])  # rests 1 mm below the prior's point
+    mc = pw_machine(confirm_s=0.2, rest_learning=True, rest_compensation=False,
+                    learn_follow_stopped=stopped)
+    cmd, tid = hold_in(mc, b0, "negative")
+    c0 = cmd.position_m.copy()
+    centre, pending = c0.copy(), []
+    p = c0 + b0
+    dt = FRAME_NS * 1e-9
+    for _ in range(15 * 3):  # 3 s of holding at 15 FPS, each trap applied 0.1 s after
+        t = now(tid)
+        centre = apply_due(mc, pending, t, centre)
+        goal = c0 + b0 + gain_on_centre * (centre - c0)
+        p_new = goal + (p - goal) * np.exp(-dt / tau_s)
+        v, p = (p_new - p) / dt, p_new
+        out = mc.particle(pstate(tid, p, v), t)
+        pending += [(t + 100_000_000, c) for c in out.traps]
+        tid += 1
+    err = float(np.linalg.norm(p - mc.target_m))
+    if stopped:  # each update takes 1 − 0.7 × 0.7 of the error: 1 → 0.51 → 0.26 → 0.13 mm
+        assert mc.learn_updates >= 3 and err <= 1.5e-4, (mc.learn_updates, err)
+    else:  # one update, then the wait for the timeout
+        assert mc.learn_updates == 1 and err > 4e-4, (mc.learn_updates, err)
+
+
 def caught(material: str, learning: bool, **cfg) -> tuple[TrappingMachine, m.TrapCommand]:
     """A partial-wave machine (rest learning on or off) armed for ``material`` whose first
     trap has been placed and applied."""

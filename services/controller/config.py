@@ -299,6 +299,13 @@ class ControllerConfig:
     # still creeping toward its new rest point would be corrected twice and overshoot).
     learn_follow_tolerance: float = 0.1
     learn_follow_timeout_s: float = 5.0
+    # A particle that stopped short of where a correction should have put it (the rest is not
+    # rigid: over an imperfect array PDMS 700 µm moved 0.29 mm for a 0.41-mm step and rested
+    # there 0.24 mm under its target) has followed it as far as it will: when its creep since
+    # the trap settled shows the decay done (learning.relaxation_rest: where it will stop is
+    # within learn_deadband_m of where it rests), the next correction need not wait for
+    # learn_follow_timeout_s. False: only "arrived" or the timeout.
+    learn_follow_stopped: bool = True
     # With learn_extrapolate the rest point of an update is where the particle will stop,
     # extrapolated from its creep since the trap settled (learning.relaxation_rest: p(t) = p∞ +
     # B e^{−t/τ}, τ = 3πμd / K) when that creep shows its decay (and such an update does not

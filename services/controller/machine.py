@@ -946,7 +946,8 @@ class TrappingMachine:
                 or trap.kind != self.kind or now_ns < self.learn_ready_ns):
             return
         t_s = (st.t_ns or now_ns) * 1e-9  # the capture time of the state's trigger
-        if cfg.learn_extrapolate and (not self.creep or t_s > self.creep[-1][0]):
+        if ((cfg.learn_extrapolate or cfg.learn_follow_stopped)
+                and (not self.creep or t_s > self.creep[-1][0])):
             self.creep.append((t_s, np.asarray(st.position_m, float)))
             del self.creep[:-_CREEP_MAX_STATES]
         if float(np.linalg.norm(st.velocity_m_s)) >= cfg.rest_speed_m_s:
@@ -961,6 +962,11 @@ class TrappingMachine:
         # stop, not where it is (learning.relaxation_rest)
         fit = relaxation_rest(np.array([c[0] for c in self.creep]),
                               np.array([c[1] for c in self.creep])) if self.creep else None
+        # stopped: the creep's decay is done, where it will stop is where it rests
+        stopped = (cfg.learn_follow_stopped and fit is not None
+                   and float(np.linalg.norm(fit[0] - rest)) <= cfg.learn_deadband_m)
+        if not cfg.learn_extrapolate:
+            fit = None  # the fit decides only whether it stopped: the rest is the mean
         creep_note = ""
         if fit is not None:
             creep_note = (f"; {_mm(float(np.linalg.norm(fit[0] - rest)))} past the mean, "
@@ -986,6 +992,8 @@ class TrappingMachine:
         how = "timeout" if follow is None else "arrived" if fit is not None else follow.followed(
             rest, now_ns, cfg.learn_follow_tolerance, cfg.learn_follow_timeout_s,
             cfg.learn_deadband_m)
+        if not how and stopped:
+            how = "stopped"  # short of where it was expected, and no longer creeping
         if not how:
             return
         e = rest - self.target_m
