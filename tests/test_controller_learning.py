@@ -367,8 +367,9 @@ def test_a_rest_point_that_moves_more_than_the_centre_is_still_learned_in_time()
     follow timeout (5 s). Exaggerated here to 1.8 Δ, so that at gain 0.7 every step
     overshoots by a quarter of the error (0.7 × 1.8 = 1.26) and the next points back while
     the error is still large: measured from the expected point instead, the second step
-    waits for the timeout. (A rest point moving less than 0.9 Δ does wait for it: the check
-    cannot tell it from one still creeping; the slow-plant test is why.)"""
+    waits for the timeout. (A rest point moving less than 0.9 Δ waits until its creep shows
+    it stopped: the check alone cannot tell it from one still creeping, the slow-plant test is
+    why; test_a_particle_that_stops_short_of_a_correction_is_corrected_again_in_time.)"""
     gain_on_centre = 1.8
     prior = rest_height_prior_m("negative", "partial-wave")
     b0 = np.array([0.0, 0.0, prior + 1.2e-3])  # rests 1.2 mm above the prior's point

@@ -21,7 +21,12 @@ with τ = 0.4 and 1.5 s). So after a correction the next one waits until the par
 followed it: the mean rest point has moved along Δc by at least (1 − ``follow_tolerance``)
 |Δc| from where it was (the remaining creep is then ≤ tol |Δc|, and the overshoot it can
 cause ≤ g · tol · |Δc|: 7 % of the step for g = 0.7, tol = 0.1), or ``follow_timeout_s`` has
-passed (the rest point does not move rigidly with the trap: b changed with the position).
+passed (the rest point does not move rigidly with the trap: b changed with the position), or
+(the machine's ``learn_follow_stopped``) the particle has stopped short: its creep since the
+trap settled shows the decay done (:func:`relaxation_rest`'s end point within the dead band of
+where it rests), so it has followed as far as it will, and waiting for the timeout would only
+leave the error uncorrected (over an imperfect array PDMS 700 µm moved 0.29 mm for a 0.41-mm
+step and rested 0.24 mm under its target for the 3 s of the hold).
 """
 
 from __future__ import annotations
@@ -94,9 +99,10 @@ class Follow:
         """The check for the next correction, from where the particle rests plus the creep
         this one may still leave along its step (it arrived short of where it was expected:
         the mean rest point still lags its true rest point by that much). Arrived beyond it
-        (a rest point that moves more than the centre, e.g. 1.1 × under a beam trap), or
-        timed out (not rigidly), the base is where it rests: measured from the expected point
-        instead, a next step in the opposite direction would wait for the timeout."""
+        (a rest point that moves more than the centre, e.g. 1.1 × under a beam trap), timed
+        out or stopped short (not rigidly), the base is where it rests: measured from the
+        expected point instead, a next step in the opposite direction would wait for the
+        timeout."""
         rest = np.asarray(rest_m, dtype=float)
         base = rest
         size = float(np.linalg.norm(self.centre_step_m))
