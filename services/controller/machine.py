@@ -210,7 +210,6 @@ class TrappingMachine:
         self.carry_seen: m.ParticleState | None = None  # the last state the governor read
         # (commit ns, trap) of the last applied traps: the one on the array at a frame's capture
         self.applied_log: deque[tuple[int, PlacedTrap]] = deque(maxlen=16)
-        self.wire_id = 0  # the last trap the gateway reported on the wire (Sending)
         self.move_limit: SpeedLimit | None = None
         self.last_move: dict[str, Any] = {}  # how the last move ended (status)
         # where the particle should rest (m) and the learned rest offset: the trap centre is
@@ -537,11 +536,11 @@ class TrappingMachine:
         latest-wins slot drops none."""
         if self._settled():
             return True
-        if not (self.cfg.move_pipeline and self.current is not None
-                and self.wire_id == self.current.trap_id):
+        c = self.carrier
+        if not (self.cfg.move_pipeline and c is not None and self.current is not None
+                and c.base_id == self.current.trap_id):  # the last commanded is on the wire
             return False
-        due_ns = self.carrier.wire_end_ns if self.carrier is not None else 0
-        return now_ns >= due_ns - round(self.cfg.move_pipeline_lead_s * 1e9)
+        return now_ns >= c.wire_end_ns - round(self.cfg.move_pipeline_lead_s * 1e9)
 
     def _settled(self) -> bool:
         """The last trap commanded in this placement is the one applied (or none yet)."""
@@ -960,13 +959,7 @@ class TrappingMachine:
         self.learn_buf = []
         # still creeping toward its rest point (slower than the rest speed): where it will
         # stop, not where it is (learning.relaxation_rest)
-        fit = relaxation_rest(np.array([c[0] for c in self.creep]),
-                              np.array([c[1] for c in self.creep])) if self.creep else None
-        # stopped: the creep's decay is done, where it will stop is where it rests
-        stopped = (cfg.learn_follow_stopped and fit is not None
-                   and float(np.linalg.norm(fit[0] - rest)) <= cfg.learn_deadband_m)
-        if not cfg.learn_extrapolate:
-            fit = None  # the fit decides only whether it stopped: the rest is the mean
+        fit = self._creep_fit() if cfg.learn_extrapolate else None
         creep_note = ""
         if fit is not None:
             creep_note = (f"; {_mm(float(np.linalg.norm(fit[0] - rest)))} past the mean, "
@@ -992,7 +985,7 @@ class TrappingMachine:
         how = "timeout" if follow is None else "arrived" if fit is not None else follow.followed(
             rest, now_ns, cfg.learn_follow_tolerance, cfg.learn_follow_timeout_s,
             cfg.learn_deadband_m)
-        if not how and stopped:
+        if not how and cfg.learn_follow_stopped and self._creep_stopped(rest):
             how = "stopped"  # short of where it was expected, and no longer creeping
         if not how:
             return
@@ -1015,6 +1008,21 @@ class TrappingMachine:
         self.creep = []
         out.notes.append(f"rest offset learned: {_mm(self.rest_offset)} (rest error "
                          f"{_mm(float(np.linalg.norm(e)))}{creep_note})")
+
+    def _creep_fit(self) -> tuple[np.ndarray, float] | None:
+        """Where the particle's creep since the trap settled will stop, and its τ
+        (learning.relaxation_rest), or None."""
+        if not self.creep:
+            return None
+        return relaxation_rest(np.array([c[0] for c in self.creep]),
+                               np.array([c[1] for c in self.creep]))
+
+    def _creep_stopped(self, rest_m: np.ndarray) -> bool:
+        """The creep's decay is done: where it will stop is within the dead band of where it
+        rests (``rest_m``, the mean of the last at-rest states)."""
+        fit = self._creep_fit()
+        return fit is not None and float(np.linalg.norm(fit[0] - rest_m)) <= (
+            self.cfg.learn_deadband_m)
 
     def _refuse(self, why: str, out: Output) -> Output:
         self.last_refusal = why
@@ -1208,15 +1216,13 @@ class TrappingMachine:
         ``move_pipeline_lead_s`` (:meth:`_may_step`; at once if the lead is longer than the
         transfer); it goes on the wire as this one commits."""
         out = Output()
-        if ev.trap_id not in self.commanded:
-            return out
-        self.wire_id = max(self.wire_id, ev.trap_id)
         c = self.carrier
-        if c is not None:
-            c.sending(ev.trap_id, now_ns, Latency.of(self.estimate, self.rig).t_trans_median_s)
-            if (self.state == MOVING and self.cfg.move_pipeline and self.last_state is not None
-                    and self.current is not None and ev.trap_id == self.current.trap_id):
-                self._carry(self.last_state, now_ns, out)
+        if c is None or not self.cfg.move_pipeline:  # off: the steps wait for Applied
+            return out
+        c.sending(ev.trap_id, now_ns, Latency.of(self.estimate, self.rig).t_trans_median_s)
+        if (self.state == MOVING and self.last_state is not None and self.current is not None
+                and ev.trap_id == self.current.trap_id):
+            self._carry(self.last_state, now_ns, out)
         return out
 
     def dependency(self, service: str, alive: bool, now_ns: int) -> Output:
