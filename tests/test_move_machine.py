@@ -10,6 +10,7 @@ import numpy as np
 import pytest
 
 from common import messages as m
+from common.acoustics.geometry import ArrayGeometry
 from services.controller.carry import (
     Path,
     drag_limited_speed_m_s,
@@ -31,6 +32,8 @@ from tests.test_controller_machine import (
     now,
     pstate,
 )
+
+GEOM = ArrayGeometry.from_rig(RIG)
 
 MU, RHO = RIG.medium.viscosity_pa_s, RIG.medium.density_kg_m3
 
@@ -305,22 +308,23 @@ def test_stiffness_scales_with_the_square_of_the_measured_amplitude():
 # -- the speed governor (beam traps) ----------------------------------------------------
 
 
-def test_the_focal_null_is_lambda_z_over_d():
-    """First null of a square aperture's focal spot: sinc(D x / (λ z)) = 0 at x = λ z / D."""
-    from services.controller.carry import focal_null_radius_m
+def test_the_allowed_lateral_lag_is_a_fraction_of_the_traps_own_well():
+    """The governor's δ_lat is move_lag_lateral_fraction × the trap's lateral well at the
+    target (common.acoustics.well): the vortex's ring is narrower than the focus's spot, so
+    a vortex carry is allowed less lag (and shorter steps)."""
+    from common.acoustics.well import lateral_well_radius_m
 
-    lam = RIG.wavelength_m
-    assert focal_null_radius_m(lam, 0.045, 0.050) == pytest.approx(lam * 0.9)
-    assert 0.57e-3 < focal_null_radius_m(lam, 0.045, 0.050) < 0.59e-3
-    with pytest.raises(ValueError, match="depth_m = 0"):
-        focal_null_radius_m(lam, 0, 0.05)
-    g = mc_cfg_governor(0.045)
     frac = ControllerConfig().move_lag_lateral_fraction
-    assert g.lateral_lag_m == pytest.approx(frac * lam * 0.045 / (RIG.array.nx * RIG.array.pitch_m))
+    target = np.array([0.025, 0.03, 0.045])
+    for kind in ("focus", "vortex"):
+        g = ControllerConfig().governor_config(GEOM, kind, target)
+        assert g.lateral_lag_m == pytest.approx(frac * lateral_well_radius_m(GEOM, kind, target))
+    assert (mc_cfg_governor(target, "vortex").lateral_lag_m
+            < 0.8 * mc_cfg_governor(target).lateral_lag_m)
 
 
-def mc_cfg_governor(depth_m: float):
-    return ControllerConfig().governor_config(RIG, depth_m)
+def mc_cfg_governor(target_m: np.ndarray, kind: str = "focus"):
+    return ControllerConfig().governor_config(GEOM, kind, np.asarray(target_m, float))
 
 
 def test_the_governor_weighs_the_lag_against_an_ellipsoid_and_rises_only_when_it_has_shown():
@@ -337,7 +341,9 @@ def test_the_governor_weighs_the_lag_against_an_ellipsoid_and_rises_only_when_it
     d45 = np.array([1.0, 0.0, -1.0]) / math.sqrt(2)
     assert gc.lag_ratio(gc.allowed_along(d45) * d45) == pytest.approx(1.0)
     z = np.zeros(3)
-    # small lag: one raise per raise_every_s, never above the ceiling
+    # small lag: one raise per raise_every_s after the first state (the lag shows from there,
+    # not from the command), never above the ceiling
+    assert g.update(1e-3, z, z, now_ns=T0) == 1e-3
     v = g.update(1e-3, z, z, now_ns=T0 + 3 * 10**8)
     assert v == pytest.approx(1.4e-3)
     assert g.update(v, z, z, now_ns=T0 + 4 * 10**8) == v  # too soon
@@ -349,7 +355,34 @@ def test_the_governor_weighs_the_lag_against_an_ellipsoid_and_rises_only_when_it
     assert v == pytest.approx(3e-3 / 1.5) and g2.cuts == 1
     # what is the lag's zero (after a re-base) is not lag
     g3 = Governor(replace(gc, smoothing=1.0), 3e-3, np.array([0, 0, 1e-3]))
+    assert g3.update(1e-3, np.array([0, 0, 1e-3]), z, T0) == 1e-3  # starts the clock
     assert g3.update(1e-3, np.array([0, 0, 1e-3]), z, T0 + 10**9) > 1e-3
+
+
+def test_a_cut_is_not_repeated_for_the_same_lag_before_it_can_show():
+    """The lag answers a cut only after t_trans + τ + a frame (raise_every_s): states in that
+    time still show the lag the cut was for, and cutting on each of them took a PS 520 µm
+    carry from 2 mm/s to the floor (0.2 mm/s) in seven states. One cut per raise_every_s for
+    the same lag; a lag that grows past recut_growth × the one cut for is cut again at once."""
+    from services.controller.carry import Governor, GovernorConfig
+
+    gc = GovernorConfig(lateral_lag_m=2e-4, axial_lag_m=6e-4, raise_factor=1.25,
+                        raise_below=0.6, raise_every_s=0.3, min_speed_m_s=2e-4,
+                        smoothing=1.0)
+    g = Governor(gc, max_speed_m_s=3e-3, reference_m=np.zeros(3))
+    z = np.zeros(3)
+    lag = np.array([2.4e-4, 0.0, 0.0])  # 1.2 × the allowed
+    v = g.update(2e-3, lag, z, T0)
+    assert v == pytest.approx(2e-3 / 1.2) and g.cuts == 1
+    for k in range(1, 4):  # the same lag for 0.2 s: the cut has not shown yet
+        assert g.update(v, lag, z, T0 + k * FRAME_NS) == v
+    assert g.cuts == 1
+    grown = 1.6 * lag  # 1.92 × the allowed > 1.25 × 1.2: cut again at once
+    v2 = g.update(v, grown, z, T0 + 4 * FRAME_NS)
+    assert v2 == pytest.approx(0.6 * v) and g.cuts == 2  # by 1/r, at most × 0.6 per cut
+    # 0.3 s after that cut the lag is still too large: the cut has shown and was not enough
+    v3 = g.update(v2, lag, z, T0 + 4 * FRAME_NS + 3 * 10**8)
+    assert v3 == pytest.approx(v2 / 1.2) and g.cuts == 3
 
 
 def test_the_governor_raises_a_stiffly_held_carry_to_the_step_limit():
@@ -369,8 +402,8 @@ def test_the_governor_raises_a_stiffly_held_carry_to_the_step_limit():
     run_move(mc, start, tid, tau_s=0.02, frames=300)
     assert mc.state == HOLDING and "arrived" in mc.reason
     gov = mc.last_move["governor"]
-    # sideways no step is longer than the allowed lateral lag (0.18 mm at z = 40 mm)
-    step_limit = mc_cfg_governor(float(target[2])).lateral_lag_m / RIG.timing.t_trans_default_s
+    # sideways no step is longer than the allowed lateral lag (0.19 mm at z = 40 mm)
+    step_limit = mc_cfg_governor(target).lateral_lag_m / RIG.timing.t_trans_default_s
     assert 0.9 * step_limit <= gov["final_speed_m_s"] <= step_limit + 1e-12
     assert gov["cuts"] == 0 and gov["raises"] >= 4
     assert gov["history"] and all(len(h) == 6 for h in gov["history"])
@@ -386,7 +419,7 @@ def test_the_governor_slows_a_sluggish_particle_to_the_allowed_lag():
     start = cmd.position_m
     target = start + np.array([0.0, 0.006, 0.0])
     move(mc, target, now(tid))
-    allowed = mc_cfg_governor(float(target[2])).lateral_lag_m
+    allowed = mc_cfg_governor(target).lateral_lag_m
     # the step limit: a sideways step is at most the allowed lateral lag
     assert mc.details()["move"]["speed_m_s"] == pytest.approx(
         allowed / RIG.timing.t_trans_default_s)

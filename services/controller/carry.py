@@ -43,7 +43,13 @@ particle's largest distance from the trap is about v τ + one step, hence no ste
 the allowed lag along it). r is smoothed over states; above 1 the speed drops at once by 1/r
 (at least × 0.6), below ``raise_below`` it rises by ``raise_factor`` at most once per
 ``raise_every_s`` (a little longer than the lag's response, τ + t_dip + t_trans ≈ 0.2 s), never
-above the step limit (one step per applied hologram, measured while carrying) or the cap. (A
+above the step limit (one step per applied hologram, measured while carrying) or the cap. The
+same response time holds for a cut: the states that follow it for ``raise_every_s`` still show
+the lag it was made for, so no second cut comes for that lag, only for one grown by
+``recut_growth`` (cutting on every state took PS 520 µm carried sideways from 2 mm/s to the
+0.2-mm/s floor in seven states, and back up took 2-3 s); and the first raise is
+``raise_every_s`` after the first state in a trap of the carry, when the lag at the design
+speed has shown, not after the command. (A
 raise to where the lag would be ``raise_below`` of the allowed, v × raise_below / r since the
 lag is ∝ v, was tried: the ratio is noisy, the staircase's share and a lateral oscillation of ±
 0.16 mm at 2.9 mm/s, so it reached the ceiling no sooner; tried again in the eleventh
@@ -53,10 +59,14 @@ against 10.0 and 0.17 mm path RMS against 0.12: a raise before the lag has shown
 s there, overshoots.) A lag that stays too large while the
 speed sits at its floor is not drag (v τ ≈ 0 there) but where the particle rests along the
 path, ahead of or behind the aim: after ``rebase_after`` such states it becomes the lag's zero.
-δ_lat is a fraction of the beam's focal spot: the first null of a square aperture D at depth z
-is λ z / D from the axis (Goodman, *Introduction to Fourier Optics*, §4.4: the sinc of the
-aperture's transform), and the restoring force of a focus or a vortex's core wall peaks inside
-it; along z a beam trap's well is the focal depth, several mm, so δ_ax is a length of its own.
+δ_lat is a fraction of the trap's own lateral well at the target (``common.acoustics.well``):
+the half-width of a focus's spot between its first nulls (λ z / D for a uniform square aperture,
+Goodman §4.4; 0.8 mm for the rig's array at z = 44 mm), of a vortex's ring around its core (0.5
+mm there); the restoring force peaks inside it. One fraction for both: with the focus's λ z / D
+for the vortex too, PS 520 µm was allowed 1.6 × the lag its narrower well keeps, the governor
+raised it past what it follows, and the sideways carries re-planned (path RMS 0.27-0.29 mm
+against 0.10 with its own well; docs/results.md). Along z a beam trap's well is the focal depth,
+several mm, so δ_ax is a length of its own.
 (The octahedron, a cage λ/2 across, keeps its design speed.)
 """
 
@@ -133,15 +143,6 @@ def speed_limit_m_s(stiffness_n_m: float, lag_m: float, diameter_m: float,
     return SpeedLimit(limits[by], drag, step, cap_m_s, by)
 
 
-def focal_null_radius_m(wavelength_m: float, depth_m: float, aperture_m: float) -> float:
-    """Distance (m) from the axis to the first null of the focal spot of a square aperture
-    of side ``aperture_m`` focused at ``depth_m``: λ z / D (module docstring)."""
-    if not (wavelength_m > 0 and depth_m > 0 and aperture_m > 0):
-        raise ValueError(f"focal_null_radius_m: wavelength_m = {wavelength_m!r}, depth_m = "
-                         f"{depth_m!r}, aperture_m = {aperture_m!r}: all must be > 0")
-    return wavelength_m * depth_m / aperture_m
-
-
 @dataclass(frozen=True)
 class GovernorConfig:
     """Bounds of the speed governor (module docstring; m, s, m/s)."""
@@ -154,6 +155,9 @@ class GovernorConfig:
     min_speed_m_s: float  # the floor of a cut
     rebase_after: int = 10  # states at the floor with the lag still too large → new zero
     smoothing: float = 0.5  # weight of the newest lag ratio
+    # within raise_every_s of a cut (before it can show) another only once the ratio has grown
+    # by this factor beyond the one cut for
+    recut_growth: float = 1.25
 
     def lag_ratio(self, lag_m: np.ndarray) -> float:
         """|lag| in units of the allowed ellipsoid (1 on its surface)."""
@@ -179,6 +183,8 @@ class Governor:
     peak_ratio: float = 0.0
     at_floor: int = 0  # consecutive states at the floor with the lag too large
     rebases: int = 0
+    cut_ns: int = 0  # when the speed was last cut
+    cut_ratio: float = 0.0  # the smoothed ratio it was cut for
     # per state: (s since the first, speed m/s, lag ratio, lag m (3)); the last 600 (40 s)
     history: deque[tuple[float, ...]] = field(default_factory=lambda: deque(maxlen=600))
     t0_ns: int = 0
@@ -187,6 +193,10 @@ class Governor:
                now_ns: int) -> float:
         """The new speed (m/s) after one state: the particle at ``particle_m`` in the trap
         whose rest point is ``rest_point_m``."""
+        if not self.history:
+            # the first state in a trap of this carry: the lag at the design speed shows from
+            # here, so the first raise is raise_every_s after it, not after the command
+            self.t0_ns, self.raised_ns = now_ns, max(self.raised_ns, now_ns)
         raw = np.asarray(rest_point_m, float) - np.asarray(particle_m, float)
         lag = raw - self.reference_m
         r = self.cfg.lag_ratio(lag)
@@ -194,8 +204,6 @@ class Governor:
         self.ratio = r if self.ratio is None else w * r + (1 - w) * self.ratio
         self.peak_ratio = max(self.peak_ratio, self.ratio)
         speed_m_s = self._update(speed_m_s, raw, now_ns)
-        if not self.history:
-            self.t0_ns = now_ns
         self.history.append((round((now_ns - self.t0_ns) * 1e-9, 3), speed_m_s, r,
                              *(float(v) for v in lag)))
         return speed_m_s
@@ -212,7 +220,11 @@ class Governor:
             return speed_m_s
         self.at_floor = 0
         if self.ratio > 1.0:
+            if ((now_ns - self.cut_ns) * 1e-9 < self.cfg.raise_every_s
+                    and self.ratio <= self.cut_ratio * self.cfg.recut_growth):
+                return speed_m_s  # the last cut has not shown yet: no second for the same lag
             self.cuts += 1
+            self.cut_ns, self.cut_ratio = now_ns, self.ratio
             self.raised_ns = now_ns  # no raise until the cut has shown
             return max(self.cfg.min_speed_m_s, speed_m_s * max(0.6, 1.0 / self.ratio))
         if (self.ratio < self.cfg.raise_below and speed_m_s < self.max_speed_m_s

@@ -11,13 +11,14 @@ from common.acoustics.plan import (
     rest_height_prior_m,
     rest_height_slope,
 )
-from services.controller.carry import GovernorConfig, focal_null_radius_m
+from common.acoustics.well import lateral_well_radius_m
+from services.controller.carry import GovernorConfig
 from services.controller.learning import zone_offset
 
 if TYPE_CHECKING:
     import numpy as np
 
-    from common.rig import RigConfig
+    from common.acoustics.geometry import ArrayGeometry
 
 STRATEGIES = ("paper", "intercept")
 # Operator's material choice → trap kind and drive, per the rig's force model
@@ -201,16 +202,19 @@ class ControllerConfig:
     move_max_replans: int = 3
     # Speed governor for beam traps (services/controller/carry.py, Governor): after the design
     # speed the carry's speed follows the measured lag; allowed lag sideways = this fraction of
-    # the focal spot's first-null radius λ z / D at the target's depth (0.35 × 0.58 mm = 0.2 mm
-    # at z = 45 mm; in the twin PDMS 700 µm is kept at a largest lag of 0.41 mm and lost at
-    # 0.6 mm, tools.holdmap --carry; in the loop 0.6 × and 0.5 × lost 3 and 4 sideways PDMS
-    # 700 µm carries of 10, at lag ratios 1.05-1.5: the loop's steps reach a full max step);
+    # the trap's lateral well at the target, the half-width of its spot between the nulls
+    # (focus) or of the ring around its core (vortex) from the array's field
+    # (common.acoustics.well: 0.25 × 0.80 mm = 0.2 mm for the focus at z = 45 mm, 0.25 × 0.52
+    # = 0.13 mm for the vortex; in the twin PDMS 700 µm is kept at a largest lag of 0.41 mm
+    # and lost at 0.6 mm, tools.holdmap --carry; in the loop 0.43 × and 0.36 × lost 3 and 4
+    # sideways PDMS 700 µm carries of 10, at lag ratios 1.05-1.5: the loop's steps reach a
+    # full max step; until the thirteenth session this was 0.35 × λ z / D for every kind);
     # along z move_lag_axial_m (PS 520 µm carried down the axis at 3.3 mm/s is kept with a
     # 0.75 mm lag). Raises: × move_raise_factor while the lag < move_raise_below × the allowed,
     # at most every move_raise_every_s (the lag shows a change after t_trans + τ + a frame ≈
     # 0.25 s; × 1.4 every 0.25 s overshot to 1.3-2.1 × the allowed). False: the design speed.
     move_governor: bool = True
-    move_lag_lateral_fraction: float = 0.35
+    move_lag_lateral_fraction: float = 0.25
     move_lag_axial_m: float = 6.0e-4
     move_raise_factor: float = 1.25
     move_raise_below: float = 0.6
@@ -419,14 +423,13 @@ class ControllerConfig:
         return self.move_stiffness_focus_n_m if kind == "focus" else (
             self.move_stiffness_octahedron_n_m)
 
-    def governor_config(self, rig: RigConfig, depth_m: float) -> GovernorConfig:
-        """The carry governor's bounds for a beam trap whose target lies at ``depth_m`` above
-        the array (m): the allowed lateral lag from the focal spot there."""
-        a = rig.array
-        null = focal_null_radius_m(rig.wavelength_m, max(depth_m, a.pitch_m),
-                                   max(a.nx, a.ny) * a.pitch_m)
+    def governor_config(self, geom: ArrayGeometry, kind: str, target_m: np.ndarray
+                        ) -> GovernorConfig:
+        """The carry governor's bounds for a beam trap of ``kind`` carried to ``target_m`` (m,
+        {C_T}): the allowed lateral lag from that trap's lateral well there."""
+        well = lateral_well_radius_m(geom, kind, target_m)
         return GovernorConfig(
-            lateral_lag_m=self.move_lag_lateral_fraction * null,
+            lateral_lag_m=self.move_lag_lateral_fraction * well,
             axial_lag_m=self.move_lag_axial_m, raise_factor=self.move_raise_factor,
             raise_below=self.move_raise_below, raise_every_s=self.move_raise_every_s,
             min_speed_m_s=self.move_min_speed_m_s)

@@ -704,9 +704,11 @@ class TrappingMachine:
         path = Path(np.vstack([start, waypoints, np.asarray(cmd.position_m, float)]))
         latency = Latency.of(self.estimate, self.rig)
         governed = self.cfg.move_governor and trap.kind in BEAM_KINDS
-        gcfg = self.cfg.governor_config(self.rig, float(cmd.position_m[2]))
         step, lag = self.cfg.move_max_step_m, self.cfg.move_allowed_lag_m
+        gcfg = None
         if governed:
+            gcfg = self.cfg.governor_config(self.geom, trap.kind,
+                                            np.asarray(cmd.position_m, float))
             # held to the allowed lag along the path: the design speed starts from it, and no
             # step is longer (a step is a jump of the trap against the particle: in the twin
             # PDMS 700 µm carried sideways in 0.3 mm steps was lost, in 0.225 mm kept)
@@ -730,7 +732,7 @@ class TrappingMachine:
         if s == HOLDING and trap.kind in BEAM_KINDS:
             self._read_weight_share(self.rest_offset)  # start − the trap's centre
         governor = None
-        if governed:  # its ceiling is the carrier's (one step per transfer, the cap)
+        if gcfg is not None:  # its ceiling is the carrier's (one step per transfer, the cap)
             governor = Governor(gcfg, max_speed_m_s=math.inf, reference_m=np.zeros(3),
                                 raised_ns=now_ns)
         self.carrier = Carrier(path, lim.speed_m_s, CarryConfig(
