@@ -117,6 +117,19 @@ def test_move_to_is_parsed_in_mm_and_refused_outside_the_workspace():
         validate(p.parse_args([*good, "--move-to", "25,25"]))
 
 
+def test_move_by_is_parsed_in_mm_and_not_with_move_to():
+    p = build_parser()
+    good = ["--scenario", str(REPO / "deploy/scenarios/ps520.toml"), "--json", "x.json"]
+    args = p.parse_args([*good, "--move-by", "0,10,-0.5"])
+    validate(args)
+    np.testing.assert_allclose(args.move_by_m, [0.0, 0.010, -0.0005])
+    assert args.move_to_m is None
+    with pytest.raises(ConfigError, match=r"--move-by = '0,10': expected DX,DY,DZ in mm"):
+        validate(p.parse_args([*good, "--move-by", "0,10"]))
+    with pytest.raises(ConfigError, match="give one of them"):
+        validate(p.parse_args([*good, "--move-by", "0,10,0", "--move-to", "25,25,35"]))
+
+
 def test_locator_errors_against_the_truth_of_each_trigger() -> None:
     """States against their own trigger's truth; predictions against the truth interpolated
     at their time between the triggers' capture times; out of view does not count."""

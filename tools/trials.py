@@ -34,6 +34,10 @@ the controller reports "arrived" (state holding again), the path error (the true
 distance from the straight segment between where it was when the move was sent and the
 target: RMS and max over the move), the distance moved, and whether the particle was *kept*:
 arrived and still held ``--move-hold-s`` later, within the trap's zone of the target.
+``--move-by DX,DY,DZ`` (mm) instead: to the point that far from where the controller holds
+the particle (its hold target), so every drop's carry is the same length wherever the drop
+was caught; a target outside the workspace is the controller's to refuse, and the record
+says so.
 
 ``--trace-dir DIR``: each drop's time series (the truth, the locator's states, the trap
 commands, the controller's states) as JSON, to see *why* a figure is what it is
@@ -553,9 +557,11 @@ def in_view(xyz_m: np.ndarray, margin_m: float = 0.005) -> bool:
 def run_trial(system: System, trial: int, seed: int, material: str, label: str,
               diameter_m: float, strategy: str, hold_s: float, timeout_s: float,
               move_to_m: np.ndarray | None = None, move_hold_s: float = 2.0,
-              move_timeout_s: float = 30.0, trace_dir: Path | None = None) -> TrialRecord:
-    """One drop (and, with ``move_to_m``, one carry after the hold); module docstring. With
-    ``trace_dir`` the drop's time series go to a file there (:mod:`tools.trialtrace`)."""
+              move_timeout_s: float = 30.0, trace_dir: Path | None = None,
+              move_by_m: np.ndarray | None = None) -> TrialRecord:
+    """One drop (and, with ``move_to_m`` or ``move_by_m``, one carry after the hold); module
+    docstring. With ``trace_dir`` the drop's time series go to a file there
+    (:mod:`tools.trialtrace`)."""
     obs = system.obs
     t_start = time.monotonic()
     system.command("disarm")  # refused when idle already: harmless
@@ -609,9 +615,12 @@ def run_trial(system: System, trial: int, seed: int, material: str, label: str,
         if state == "failed":
             break
     moved: dict[str, Any] = {}
-    if trapped and move_to_m is not None:
+    goal_m = move_to_m
+    if move_by_m is not None and target_m is not None:
+        goal_m = np.asarray(target_m, float) + move_by_m  # from where it is held
+    if trapped and goal_m is not None:
         zone = (ZONE_FOCUS_M if material == "negative" else ZONE_OCTAHEDRON_M)
-        moved = run_move(system, move_to_m, move_hold_s, move_timeout_s, zone)
+        moved = run_move(system, goal_m, move_hold_s, move_timeout_s, zone)
         if moved.get("move_target_m") is not None:
             target_m = np.asarray(moved["move_target_m"])  # the deviation is after the move
     end = time.monotonic()
@@ -888,6 +897,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="override one rig field for every process, e.g. can.fd=true")
     p.add_argument("--move-to", default=None, metavar="X,Y,Z",
                    help="after the hold, carry the particle to this point (mm, {C_T})")
+    p.add_argument("--move-by", default=None, metavar="DX,DY,DZ",
+                   help="after the hold, carry the particle this far from where it is held "
+                        "(mm; instead of --move-to)")
     p.add_argument("--move-hold-s", type=float, default=2.0,
                    help="after arriving, held this long to count as kept (default 2)")
     p.add_argument("--move-timeout-s", type=float, default=30.0,
@@ -911,7 +923,18 @@ def validate(args: argparse.Namespace) -> Path:
     if args.seed < 0:
         raise ConfigError(f"--seed = {args.seed}: must be ≥ 0")
     rig = load_rig(overrides=args.rig_set)  # a bad --rig-set is refused before anything starts
-    args.move_to_m = None
+    args.move_to_m = args.move_by_m = None
+    if getattr(args, "move_by", None) is not None:
+        if getattr(args, "move_to", None) is not None:
+            raise ConfigError(f"--move-by = {args.move_by!r} with --move-to = "
+                              f"{args.move_to!r}: give one of them")
+        try:
+            dxyz = [float(v) * 1e-3 for v in args.move_by.split(",")]
+        except ValueError:
+            dxyz = []
+        if len(dxyz) != 3 or not all(math.isfinite(v) for v in dxyz):
+            raise ConfigError(f"--move-by = {args.move_by!r}: expected DX,DY,DZ in mm")
+        args.move_by_m = np.array(dxyz)
     if getattr(args, "move_to", None) is not None:
         try:
             xyz = [float(v) * 1e-3 for v in args.move_to.split(",")]
@@ -924,6 +947,7 @@ def validate(args: argparse.Namespace) -> Path:
                               f"{[v * 1e3 for v in rig.workspace.min_m]} .. "
                               f"{[v * 1e3 for v in rig.workspace.max_m]} mm")
         args.move_to_m = np.array(xyz)
+    if args.move_to_m is not None or args.move_by_m is not None:
         for flag in ("move_hold_s", "move_timeout_s"):
             v = getattr(args, flag)
             if not (v >= 0 and math.isfinite(v)):
@@ -975,7 +999,8 @@ def run(args: argparse.Namespace, scenario: Path,
                                 getattr(args, "move_to_m", None),
                                 getattr(args, "move_hold_s", 2.0),
                                 getattr(args, "move_timeout_s", 30.0),
-                                getattr(args, "trace_dir", None))
+                                getattr(args, "trace_dir", None),
+                                getattr(args, "move_by_m", None))
                 records.append(rec)
                 system._say(f"  trial {i + 1}: {rec.outcome}")
                 progress(i + 1, args.trials, sum(r.trapped for r in records))
@@ -1002,6 +1027,8 @@ def run(args: argparse.Namespace, scenario: Path,
         "camera_set": args.camera_set,
         "move_to_m": None if getattr(args, "move_to_m", None) is None
         else args.move_to_m.tolist(),
+        "move_by_m": None if getattr(args, "move_by_m", None) is None
+        else args.move_by_m.tolist(),
         "trials": [asdict(r) for r in records],
         "summary": summary,
     }
