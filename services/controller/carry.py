@@ -44,12 +44,16 @@ the allowed lag along it). r is smoothed over states; above 1 the speed drops at
 (at least × 0.6), below ``raise_below`` it rises by ``raise_factor`` at most once per
 ``raise_every_s`` (a little longer than the lag's response, τ + t_dip + t_trans ≈ 0.2 s), never
 above the step limit (one step per applied hologram, measured while carrying) or the cap. The
-same response time holds for a cut: the states that follow it for ``raise_every_s`` still show
-the lag it was made for, so no second cut comes for that lag, only for one grown by
-``recut_growth`` (cutting on every state took PS 520 µm carried sideways from 2 mm/s to the
-0.2-mm/s floor in seven states, and back up took 2-3 s); and the first raise is
-``raise_every_s`` after the first state in a trap of the carry, when the lag at the design
-speed has shown, not after the command. (A
+first raise is ``raise_every_s`` after the first state in a trap of the carry, when the lag at
+the design speed has shown, not after the command. A cut comes on every state whose smoothed
+ratio is above 1, though the states that follow a cut for ``raise_every_s`` still show the lag
+it was made for: for PS 520 µm carried sideways that took the speed from 2 mm/s to the
+0.2-mm/s floor in seven states, and back up took 2-3 s. ``recut_growth`` > 0 holds such
+second cuts back (one only for a lag grown by that factor): PS 520 µm sideways took 9.1 s
+instead of 10.3, but PDMS 500 µm held high in a far off-axis focus, whose lag runs on for τ ≈
+0.4-1 s and whose well gives way beyond a lag (the ratio 0.4-0.6 at 1.1 mm/s, 2 at 1.4), was
+then raised again before its lag had shown and left the path (2 of 3 carries kept, against 3
+of 3), so it is off (0). (A
 raise to where the lag would be ``raise_below`` of the allowed, v × raise_below / r since the
 lag is ∝ v, was tried: the ratio is noisy, the staircase's share and a lateral oscillation of ±
 0.16 mm at 2.9 mm/s, so it reached the ceiling no sooner; tried again in the eleventh
@@ -155,9 +159,9 @@ class GovernorConfig:
     min_speed_m_s: float  # the floor of a cut
     rebase_after: int = 10  # states at the floor with the lag still too large → new zero
     smoothing: float = 0.5  # weight of the newest lag ratio
-    # within raise_every_s of a cut (before it can show) another only once the ratio has grown
-    # by this factor beyond the one cut for
-    recut_growth: float = 1.25
+    # > 0: within raise_every_s of a cut (before it can show) another only once the ratio has
+    # grown by this factor beyond the one cut for; 0: a cut on every state above 1
+    recut_growth: float = 0.0
 
     def lag_ratio(self, lag_m: np.ndarray) -> float:
         """|lag| in units of the allowed ellipsoid (1 on its surface)."""
