@@ -912,6 +912,17 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
+def _mm_triple(flag: str, text: str, names: str) -> np.ndarray:
+    """Three comma-separated numbers in mm → (3,) m; ConfigError naming ``flag`` otherwise."""
+    try:
+        xyz = [float(v) * 1e-3 for v in text.split(",")]
+    except ValueError:
+        xyz = []
+    if len(xyz) != 3 or not all(math.isfinite(v) for v in xyz):
+        raise ConfigError(f"{flag} = {text!r}: expected {names} in mm")
+    return np.array(xyz)
+
+
 def validate(args: argparse.Namespace) -> Path:
     """Refuse bad arguments with the flag's name and value; returns the scenario path."""
     if args.trials < 1:
@@ -928,25 +939,14 @@ def validate(args: argparse.Namespace) -> Path:
         if getattr(args, "move_to", None) is not None:
             raise ConfigError(f"--move-by = {args.move_by!r} with --move-to = "
                               f"{args.move_to!r}: give one of them")
-        try:
-            dxyz = [float(v) * 1e-3 for v in args.move_by.split(",")]
-        except ValueError:
-            dxyz = []
-        if len(dxyz) != 3 or not all(math.isfinite(v) for v in dxyz):
-            raise ConfigError(f"--move-by = {args.move_by!r}: expected DX,DY,DZ in mm")
-        args.move_by_m = np.array(dxyz)
+        args.move_by_m = _mm_triple("--move-by", args.move_by, "DX,DY,DZ")
     if getattr(args, "move_to", None) is not None:
-        try:
-            xyz = [float(v) * 1e-3 for v in args.move_to.split(",")]
-        except ValueError:
-            xyz = []
-        if len(xyz) != 3 or not all(math.isfinite(v) for v in xyz):
-            raise ConfigError(f"--move-to = {args.move_to!r}: expected X,Y,Z in mm")
-        if not rig.in_workspace(xyz):
+        xyz = _mm_triple("--move-to", args.move_to, "X,Y,Z")
+        if not rig.in_workspace(tuple(xyz)):
             raise ConfigError(f"--move-to = {args.move_to!r}: outside the workspace "
                               f"{[v * 1e3 for v in rig.workspace.min_m]} .. "
                               f"{[v * 1e3 for v in rig.workspace.max_m]} mm")
-        args.move_to_m = np.array(xyz)
+        args.move_to_m = xyz
     if args.move_to_m is not None or args.move_by_m is not None:
         for flag in ("move_hold_s", "move_timeout_s"):
             v = getattr(args, flag)
