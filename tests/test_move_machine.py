@@ -391,6 +391,24 @@ def test_with_recut_growth_a_cut_is_not_repeated_for_the_same_lag_before_it_can_
     assert every.cuts == 3 and v == pytest.approx(2e-3 / 1.2 ** 3)
 
 
+def test_a_slow_loop_spaces_the_raises_by_its_latency():
+    """A speed change shows in the lag t_trans + the state's age after it, plus the particle's
+    τ (raise_every_s): on a loaded host whose states arrive 0.3 s old the raises wait for that
+    too (at a fixed 0.3 s they came before the last had shown and PS 520 µm was lost)."""
+    from services.controller.carry import Governor, GovernorConfig
+
+    gc = GovernorConfig(lateral_lag_m=2e-4, axial_lag_m=6e-4, raise_factor=1.25,
+                        raise_below=0.6, raise_every_s=0.2, min_speed_m_s=2e-4)
+    z = np.zeros(3)
+    idle, loaded = (Governor(gc, max_speed_m_s=3e-3, reference_m=z) for _ in range(2))
+    for g, loop_s in ((idle, 0.1), (loaded, 0.4)):
+        assert g.update(1e-3, z, z, T0, loop_s) == 1e-3  # the clock starts
+    assert idle.update(1e-3, z, z, T0 + 3 * 10**8, 0.1) == pytest.approx(1.25e-3)
+    assert loaded.update(1e-3, z, z, T0 + 3 * 10**8, 0.4) == 1e-3  # not yet shown
+    assert loaded.response_s() == pytest.approx(0.6)
+    assert loaded.update(1e-3, z, z, T0 + 6 * 10**8, 0.4) == pytest.approx(1.25e-3)
+
+
 def test_the_governor_raises_a_stiffly_held_carry_to_the_step_limit():
     """A design stiffness 500 × too low (design speed ≈ 0.6 mm/s) on a particle that follows
     within τ = 20 ms: the measured lag is small, so the speed rises to the step limit."""

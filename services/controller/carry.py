@@ -42,11 +42,14 @@ trap's steps, so it holds the staircase's share of the lag too; the
 particle's largest distance from the trap is about v τ + one step, hence no step longer than
 the allowed lag along it). r is smoothed over states; above 1 the speed drops at once by 1/r
 (at least × 0.6), below ``raise_below`` it rises by ``raise_factor`` at most once per
-``raise_every_s`` (a little longer than the lag's response, τ + t_dip + t_trans ≈ 0.2 s), never
+response time, the loop's measured latency (t_trans p90 + the state's age, ≈ 0.11 s idle, 0.3-0.5
+s on a loaded host where the twin renders frames late) plus ``raise_every_s`` (the particle's
+share, its relaxation τ and a frame: 0.2 s; fixed at 0.3 s in all, a loaded host's raises came
+before the last had shown and PS 520 µm was lost sideways), never
 above the step limit (one step per applied hologram, measured while carrying) or the cap. The
-first raise is ``raise_every_s`` after the first state in a trap of the carry, when the lag at
+first raise is a response time after the first state in a trap of the carry, when the lag at
 the design speed has shown, not after the command. A cut comes on every state whose smoothed
-ratio is above 1, though the states that follow a cut for ``raise_every_s`` still show the lag
+ratio is above 1, though the states that follow a cut for a response time still show the lag
 it was made for: for PS 520 µm carried sideways that took the speed from 2 mm/s to the
 0.2-mm/s floor in seven states, and back up took 2-3 s. ``recut_growth`` > 0 holds such
 second cuts back (one only for a lag grown by that factor): PS 520 µm sideways took 9.1 s
@@ -159,7 +162,7 @@ class GovernorConfig:
     min_speed_m_s: float  # the floor of a cut
     rebase_after: int = 10  # states at the floor with the lag still too large → new zero
     smoothing: float = 0.5  # weight of the newest lag ratio
-    # > 0: within raise_every_s of a cut (before it can show) another only once the ratio has
+    # > 0: within a response time of a cut (before it can show) another only once the ratio has
     # grown by this factor beyond the one cut for; 0: a cut on every state above 1
     recut_growth: float = 0.0
 
@@ -189,17 +192,21 @@ class Governor:
     rebases: int = 0
     cut_ns: int = 0  # when the speed was last cut
     cut_ratio: float = 0.0  # the smoothed ratio it was cut for
+    loop_s: float | None = None  # smoothed loop latency: command → field + the state's age (s)
     # per state: (s since the first, speed m/s, lag ratio, lag m (3)); the last 600 (40 s)
     history: deque[tuple[float, ...]] = field(default_factory=lambda: deque(maxlen=600))
     t0_ns: int = 0
 
     def update(self, speed_m_s: float, rest_point_m: np.ndarray, particle_m: np.ndarray,
-               now_ns: int) -> float:
+               now_ns: int, loop_s: float = 0.0) -> float:
         """The new speed (m/s) after one state: the particle at ``particle_m`` in the trap
-        whose rest point is ``rest_point_m``."""
+        whose rest point is ``rest_point_m``; ``loop_s`` the loop's latency for it (s: the
+        command's way to the field, t_trans p90, plus the state's age since its capture)."""
+        if math.isfinite(loop_s) and loop_s >= 0:
+            self.loop_s = loop_s if self.loop_s is None else 0.7 * self.loop_s + 0.3 * loop_s
         if not self.history:
             # the first state in a trap of this carry: the lag at the design speed shows from
-            # here, so the first raise is raise_every_s after it, not after the command
+            # here, so the first raise is a response time after it, not after the command
             self.t0_ns, self.raised_ns = now_ns, max(self.raised_ns, now_ns)
         raw = np.asarray(rest_point_m, float) - np.asarray(particle_m, float)
         lag = raw - self.reference_m
@@ -212,6 +219,12 @@ class Governor:
                              *(float(v) for v in lag)))
         return speed_m_s
 
+    def response_s(self) -> float:
+        """How long a speed change takes to show in the lag (s): the loop's latency (the new
+        carrot reaches the field t_trans after the command, and is seen t_dip after that) plus
+        ``raise_every_s``, the particle's share (its relaxation τ and a frame)."""
+        return self.cfg.raise_every_s + (self.loop_s or 0.0)
+
     def _update(self, speed_m_s: float, raw: np.ndarray, now_ns: int) -> float:
         if self.ratio > 1.0 and speed_m_s <= self.cfg.min_speed_m_s * 1.0001:
             # cut to the floor and still too far: not drag (v τ is ~0 here) but where the
@@ -223,8 +236,9 @@ class Governor:
                 self.rebases += 1
             return speed_m_s
         self.at_floor = 0
+        response_s = self.response_s()
         if self.ratio > 1.0:
-            if ((now_ns - self.cut_ns) * 1e-9 < self.cfg.raise_every_s
+            if ((now_ns - self.cut_ns) * 1e-9 < response_s
                     and self.ratio <= self.cut_ratio * self.cfg.recut_growth):
                 return speed_m_s  # the last cut has not shown yet: no second for the same lag
             self.cuts += 1
@@ -232,7 +246,7 @@ class Governor:
             self.raised_ns = now_ns  # no raise until the cut has shown
             return max(self.cfg.min_speed_m_s, speed_m_s * max(0.6, 1.0 / self.ratio))
         if (self.ratio < self.cfg.raise_below and speed_m_s < self.max_speed_m_s
-                and (now_ns - self.raised_ns) * 1e-9 >= self.cfg.raise_every_s):
+                and (now_ns - self.raised_ns) * 1e-9 >= response_s):
             self.raised_ns = now_ns
             self.raises += 1
             return min(self.max_speed_m_s, speed_m_s * self.cfg.raise_factor)
@@ -392,13 +406,14 @@ class Carrier:
             self.base_id, self.s_base_m = trap_id, self.placed_s_m[trap_id]
 
     def observe(self, trap_id: int, rest_point_m: np.ndarray, particle_m: np.ndarray,
-                now_ns: int) -> None:
-        """One state of the particle in the applied trap (id, its rest point): the governor
-        adapts the speed (no-op without one, or for a trap this carry did not place)."""
+                now_ns: int, loop_s: float = 0.0) -> None:
+        """One state of the particle in the applied trap (id, its rest point; ``loop_s`` the
+        loop's latency for it, :meth:`Governor.update`): the governor adapts the speed (no-op
+        without one, or for a trap this carry did not place)."""
         g = self.governor
         if g is None or trap_id not in self.placed_s_m or self.at_end():
             return
-        self.speed_m_s = g.update(self.speed_m_s, rest_point_m, particle_m, now_ns)
+        self.speed_m_s = g.update(self.speed_m_s, rest_point_m, particle_m, now_ns, loop_s)
 
     @property
     def target_m(self) -> np.ndarray:

@@ -212,15 +212,17 @@ class ControllerConfig:
     # full max step; until the thirteenth session this was 0.35 × λ z / D for every kind);
     # along z move_lag_axial_m (PS 520 µm carried down the axis at 3.3 mm/s is kept with a
     # 0.75 mm lag). Raises: × move_raise_factor while the lag < move_raise_below × the allowed,
-    # at most every move_raise_every_s (the lag shows a change after t_trans + τ + a frame ≈
-    # 0.25 s; × 1.4 every 0.25 s overshot to 1.3-2.1 × the allowed). False: the design speed.
+    # at most once per response time: the loop's measured latency (t_trans p90 + the state's
+    # age, ≈ 0.11 s idle, 0.3-0.5 s beside two busy loops) + move_raise_every_s, the particle's
+    # share (τ + a frame; the lag shows a change after t_trans + τ + t_dip ≈ 0.3 s idle; × 1.4
+    # every 0.25 s overshot to 1.3-2.1 × the allowed). move_governor false: the design speed.
     move_governor: bool = True
     move_lag_lateral_fraction: float = 0.25
     move_lag_axial_m: float = 6.0e-4
     move_raise_factor: float = 1.25
     move_raise_below: float = 0.6
-    move_raise_every_s: float = 0.3
-    # > 0: within move_raise_every_s of a cut another only for a lag grown by this factor
+    move_raise_every_s: float = 0.2
+    # > 0: within a response time of a cut another only for a lag grown by this factor
     # (PS 520 µm sideways 9.1 s against 10.3, but PDMS 500 µm, whose lag runs on for ~τ ≈
     # 0.4-1 s after a cut, was then raised again too soon and lost off the path); 0: a cut on
     # every state whose lag is too large

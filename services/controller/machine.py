@@ -810,7 +810,9 @@ class TrappingMachine:
         if st is not self.carry_seen:  # each state once (ticks repeat the last one)
             self.carry_seen = st
             felt = self._trap_felt(st.t_ns, p) or trap
-            c.observe(felt.trap_id, felt.rest_point_m, p, now_ns)
+            age_s = max(0.0, (now_ns - (st.t_ns or now_ns)) * 1e-9)
+            c.observe(felt.trap_id, felt.rest_point_m, p, now_ns,
+                      Latency.of(self.estimate, self.rig).t_trans_p90_s + age_s)
             self._track(c, trap, p)
         if not self._may_step(now_ns):
             return
