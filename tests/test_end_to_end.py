@@ -73,15 +73,21 @@ def check_trace(path: Path, r) -> None:
     assert "holding" in [s for _, s, _ in doc["transitions"]]
     last = truth[truth[:, 0] >= truth[-1, 0] - 1.0, 2:5].mean(axis=0)
     np.testing.assert_allclose(last, r.particle_position_m, atol=1e-4)
-    # and it reads back (python -m tools.trialtrace): at the end of the hold the error it
-    # gives against the record's target is the record's deviation (the particle at rest: the
-    # last second's mean and its last frame agree to the locator's resolution)
+    # and it reads back (python -m tools.trialtrace): its last row is a frame of the last
+    # second, and its error against the record's target differs from the record's deviation
+    # (the record's position, the last second's mean, against that target) by at most that
+    # frame's distance from it (triangle inequality; a PS 400 µm sphere in the vortex swings
+    # by tenths of a mm about its rest point)
     assert r.target_position_m is not None
     hv = hold_view(load_trace(path), np.asarray(r.target_position_m), every_s=0.1,
                    span_s=truth[-1, 0] - min(s[0] for s in doc["transitions"]
                                              if s[1] == "holding"))
     assert hv is not None and hv["truth"]
-    assert float(np.linalg.norm(hv["truth"][-1][4:7])) == pytest.approx(r.deviation_m, abs=5e-5)
+    row = np.asarray(hv["truth"][-1], float)
+    np.testing.assert_allclose(row[1:4] - np.asarray(r.target_position_m), row[4:7])
+    off_mean = float(np.linalg.norm(row[1:4] - np.asarray(r.particle_position_m)))
+    assert off_mean < 1e-3  # a frame of the hold's end, not of the catch
+    assert abs(float(np.linalg.norm(row[4:7])) - r.deviation_m) <= off_mean + 1e-5
 
 
 def test_ps_and_pdms_drops_are_trapped_and_held(tmp_path: Path) -> None:
