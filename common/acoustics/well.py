@@ -5,9 +5,9 @@ a focus draws a negative-contrast particle (PDMS) to its pressure maximum, and t
 at the spot's first null; a vortex holds a positive-contrast particle (PS) in its dark core,
 and the well ends at the ring of the pressure maximum around it. Beyond that radius the
 lateral force points away from the axis (into the side lobe, or off the ring), so a particle
-that lags its trap by that much is lost. Both are the first radial extremum of |p| beyond
-the centre, which is how :func:`lateral_well_radius_m` finds them, for any trap the array
-makes (no table per kind).
+that lags its trap by that much is lost. Both are the extrema of |p| that bound the central
+one (a maximum for the focus, a minimum for the vortex), which is how
+:func:`lateral_well_radius_m` finds them, for any trap the array makes (no table per kind).
 
 For a uniformly driven square aperture of side D focused at depth z, the Fraunhofer focal
 field is the aperture's Fourier transform, sinc(π D x / (λ z)) along x, whose first null is
