@@ -359,38 +359,6 @@ def test_the_governor_weighs_the_lag_against_an_ellipsoid_and_rises_only_when_it
     assert g3.update(1e-3, np.array([0, 0, 1e-3]), z, T0 + 10**9) > 1e-3
 
 
-def test_with_recut_growth_a_cut_is_not_repeated_for_the_same_lag_before_it_can_show():
-    """The lag answers a cut only after t_trans + τ + a frame (raise_every_s): states in that
-    time still show the lag the cut was for, and cutting on each of them took a PS 520 µm
-    carry from 2 mm/s to the floor (0.2 mm/s) in seven states. With recut_growth > 0 (off in
-    the shipped config) one cut per raise_every_s for the same lag; a lag that grows past
-    recut_growth × the one cut for is cut again at once; with 0 every state above 1 cuts."""
-    from services.controller.carry import Governor, GovernorConfig
-
-    gc = GovernorConfig(lateral_lag_m=2e-4, axial_lag_m=6e-4, raise_factor=1.25,
-                        raise_below=0.6, raise_every_s=0.3, min_speed_m_s=2e-4,
-                        smoothing=1.0, recut_growth=1.25)
-    g = Governor(gc, max_speed_m_s=3e-3, reference_m=np.zeros(3))
-    z = np.zeros(3)
-    lag = np.array([2.4e-4, 0.0, 0.0])  # 1.2 × the allowed
-    v = g.update(2e-3, lag, z, T0)
-    assert v == pytest.approx(2e-3 / 1.2) and g.cuts == 1
-    for k in range(1, 4):  # the same lag for 0.2 s: the cut has not shown yet
-        assert g.update(v, lag, z, T0 + k * FRAME_NS) == v
-    assert g.cuts == 1
-    grown = 1.6 * lag  # 1.92 × the allowed > 1.25 × 1.2: cut again at once
-    v2 = g.update(v, grown, z, T0 + 4 * FRAME_NS)
-    assert v2 == pytest.approx(0.6 * v) and g.cuts == 2  # by 1/r, at most × 0.6 per cut
-    # 0.3 s after that cut the lag is still too large: the cut has shown and was not enough
-    v3 = g.update(v2, lag, z, T0 + 4 * FRAME_NS + 3 * 10**8)
-    assert v3 == pytest.approx(v2 / 1.2) and g.cuts == 3
-    every = Governor(replace(gc, recut_growth=0.0), max_speed_m_s=3e-3, reference_m=z)
-    v = 2e-3
-    for k in range(3):
-        v = every.update(v, lag, z, T0 + k * FRAME_NS)
-    assert every.cuts == 3 and v == pytest.approx(2e-3 / 1.2 ** 3)
-
-
 def test_a_slow_loop_spaces_the_raises_by_its_latency():
     """A speed change shows in the lag t_trans + the state's age after it, plus the particle's
     τ (raise_every_s): on a loaded host whose states arrive 0.3 s old the raises wait for that

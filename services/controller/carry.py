@@ -50,13 +50,12 @@ above the step limit (one step per applied hologram, measured while carrying) or
 first raise is a response time after the first state in a trap of the carry, when the lag at
 the design speed has shown, not after the command. A cut comes on every state whose smoothed
 ratio is above 1, though the states that follow a cut for a response time still show the lag
-it was made for: for PS 520 µm carried sideways that took the speed from 2 mm/s to the
-0.2-mm/s floor in seven states, and back up took 2-3 s. ``recut_growth`` > 0 holds such
-second cuts back (one only for a lag grown by that factor): PS 520 µm sideways took 9.1 s
-instead of 10.3, but PDMS 500 µm held high in a far off-axis focus, whose lag runs on for τ ≈
-0.4-1 s and whose well gives way beyond a lag (the ratio 0.4-0.6 at 1.1 mm/s, 2 at 1.4), was
-then raised again before its lag had shown and left the path (2 of 3 carries kept, against 3
-of 3), so it is off (0). (A
+it was made for (for PS 520 µm carried sideways that takes the speed from 2 mm/s to the
+0.2-mm/s floor in seven states). Holding such second cuts back was tried (one only for a lag
+grown 1.25 ×): PS 520 µm sideways took 9.1 s instead of 10.3, but PDMS 500 µm held high in a
+far off-axis focus, whose lag runs on for τ ≈ 0.4-1 s and whose well gives way beyond a lag
+(the ratio 0.4-0.6 at 1.1 mm/s, 2 at 1.4), was then raised again before its lag had shown and
+left the path (2 of 3 carries kept, against 3 of 3); not kept. (A
 raise to where the lag would be ``raise_below`` of the allowed, v × raise_below / r since the
 lag is ∝ v, was tried: the ratio is noisy, the staircase's share and a lateral oscillation of ±
 0.16 mm at 2.9 mm/s, so it reached the ceiling no sooner; tried again in the eleventh
@@ -162,9 +161,6 @@ class GovernorConfig:
     min_speed_m_s: float  # the floor of a cut
     rebase_after: int = 10  # states at the floor with the lag still too large → new zero
     smoothing: float = 0.5  # weight of the newest lag ratio
-    # > 0: within a response time of a cut (before it can show) another only once the ratio has
-    # grown by this factor beyond the one cut for; 0: a cut on every state above 1
-    recut_growth: float = 0.0
 
     def lag_ratio(self, lag_m: np.ndarray) -> float:
         """|lag| in units of the allowed ellipsoid (1 on its surface)."""
@@ -190,8 +186,6 @@ class Governor:
     peak_ratio: float = 0.0
     at_floor: int = 0  # consecutive states at the floor with the lag too large
     rebases: int = 0
-    cut_ns: int = 0  # when the speed was last cut
-    cut_ratio: float = 0.0  # the smoothed ratio it was cut for
     loop_s: float | None = None  # smoothed loop latency: command → field + the state's age (s)
     # per state: (s since the first, speed m/s, lag ratio, lag m (3)); the last 600 (40 s)
     history: deque[tuple[float, ...]] = field(default_factory=lambda: deque(maxlen=600))
@@ -207,7 +201,7 @@ class Governor:
         if not self.history:
             # the first state in a trap of this carry: the lag at the design speed shows from
             # here, so the first raise is a response time after it, not after the command
-            self.t0_ns, self.raised_ns = now_ns, max(self.raised_ns, now_ns)
+            self.t0_ns = self.raised_ns = now_ns
         raw = np.asarray(rest_point_m, float) - np.asarray(particle_m, float)
         lag = raw - self.reference_m
         r = self.cfg.lag_ratio(lag)
@@ -236,17 +230,12 @@ class Governor:
                 self.rebases += 1
             return speed_m_s
         self.at_floor = 0
-        response_s = self.response_s()
         if self.ratio > 1.0:
-            if ((now_ns - self.cut_ns) * 1e-9 < response_s
-                    and self.ratio <= self.cut_ratio * self.cfg.recut_growth):
-                return speed_m_s  # the last cut has not shown yet: no second for the same lag
             self.cuts += 1
-            self.cut_ns, self.cut_ratio = now_ns, self.ratio
             self.raised_ns = now_ns  # no raise until the cut has shown
             return max(self.cfg.min_speed_m_s, speed_m_s * max(0.6, 1.0 / self.ratio))
         if (self.ratio < self.cfg.raise_below and speed_m_s < self.max_speed_m_s
-                and (now_ns - self.raised_ns) * 1e-9 >= response_s):
+                and (now_ns - self.raised_ns) * 1e-9 >= self.response_s()):
             self.raised_ns = now_ns
             self.raises += 1
             return min(self.max_speed_m_s, speed_m_s * self.cfg.raise_factor)

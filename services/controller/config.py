@@ -80,7 +80,6 @@ class ControllerConfig:
         "move_raise_factor": (1.0, 4.0),
         "move_raise_below": (0.0, 1.0),
         "move_raise_every_s": (0.0, 10.0),
-        "move_recut_growth": (0.0, 10.0),
         "move_min_speed_m_s": (1e-7, 0.1),
         "move_track_gain": (0.0, 1.0),
         "move_track_max_step_m": (0.0, 0.005),
@@ -222,11 +221,6 @@ class ControllerConfig:
     move_raise_factor: float = 1.25
     move_raise_below: float = 0.6
     move_raise_every_s: float = 0.2
-    # > 0: within a response time of a cut another only for a lag grown by this factor
-    # (PS 520 µm sideways 9.1 s against 10.3, but PDMS 500 µm, whose lag runs on for ~τ ≈
-    # 0.4-1 s after a cut, was then raised again too soon and lost off the path); 0: a cut on
-    # every state whose lag is too large
-    move_recut_growth: float = 0.0
     # the governor's floor; a lag that stays above the allowed while the speed sits there is
     # not drag but a rest error along the path: it becomes the lag's new zero
     move_min_speed_m_s: float = 2.0e-4
@@ -440,7 +434,7 @@ class ControllerConfig:
             lateral_lag_m=self.move_lag_lateral_fraction * well,
             axial_lag_m=self.move_lag_axial_m, raise_factor=self.move_raise_factor,
             raise_below=self.move_raise_below, raise_every_s=self.move_raise_every_s,
-            min_speed_m_s=self.move_min_speed_m_s, recut_growth=self.move_recut_growth)
+            min_speed_m_s=self.move_min_speed_m_s)
 
     def dependency_list(self) -> tuple[str, ...]:
         """``dependencies`` as a tuple of service names."""

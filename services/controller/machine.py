@@ -733,8 +733,7 @@ class TrappingMachine:
             self._read_weight_share(self.rest_offset)  # start − the trap's centre
         governor = None
         if gcfg is not None:  # its ceiling is the carrier's (one step per transfer, the cap)
-            governor = Governor(gcfg, max_speed_m_s=math.inf, reference_m=np.zeros(3),
-                                raised_ns=now_ns)
+            governor = Governor(gcfg, max_speed_m_s=math.inf, reference_m=np.zeros(3))
         self.carrier = Carrier(path, lim.speed_m_s, CarryConfig(
             max_step_m=step, min_step_m=self.cfg.move_min_step_m,
             replan_lag_m=self.cfg.move_replan_lag_m, allowed_lag_m=self.cfg.move_allowed_lag_m,
@@ -807,12 +806,14 @@ class TrappingMachine:
         if c is None or trap is None:
             return
         p = np.asarray(st.position_m, float)
+        # the state's age since its capture, and the loop's latency for it: the command's way
+        # to the field (t_trans p90) plus that age
+        age_s = max(0.0, (now_ns - (st.t_ns or now_ns)) * 1e-9)
+        loop_s = Latency.of(self.estimate, self.rig).t_trans_p90_s + age_s
         if st is not self.carry_seen:  # each state once (ticks repeat the last one)
             self.carry_seen = st
             felt = self._trap_felt(st.t_ns, p) or trap
-            age_s = max(0.0, (now_ns - (st.t_ns or now_ns)) * 1e-9)
-            c.observe(felt.trap_id, felt.rest_point_m, p, now_ns,
-                      Latency.of(self.estimate, self.rig).t_trans_p90_s + age_s)
+            c.observe(felt.trap_id, felt.rest_point_m, p, now_ns, loop_s)
             self._track(c, trap, p)
         if not self._may_step(now_ns):
             return
@@ -840,15 +841,13 @@ class TrappingMachine:
                                                 out)
                 c.placed_s_m[self.current.trap_id] = c.path.length_m
             return
-        latency = Latency.of(self.estimate, self.rig)
-        age_s = max(0.0, (now_ns - (st.t_ns or now_ns)) * 1e-9)
         if age_s > self.cfg.move_stale_s:
             return  # not seen lately: the carrot waits (closed loop)
-        action, point = c.next_point(p, now_ns, latency.t_trans_p90_s + age_s)
+        action, point = c.next_point(p, now_ns, loop_s)
         if action == "replan":
             out.notes.append(f"move re-planned ({c.replans}/{self.cfg.move_max_replans}) "
                              f"from {_mm(p)} at {c.speed_m_s * 1e3:.2f} mm/s")
-            action, point = c.next_point(p, now_ns, latency.t_trans_p90_s + age_s)
+            action, point = c.next_point(p, now_ns, loop_s)
         if action == "give-up":
             self.current = self._place_rest(trap.kind, p, st.trace.stamped(STAGE), out)
             self._go(HOLDING, f"move stopped: the particle is {_mm(c.max_off_path_m)} off "
